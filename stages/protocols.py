@@ -460,6 +460,7 @@ def train_supervised(images: np.ndarray, rotations: np.ndarray, config, settings
     in-plane augmentation). images (N, S, S, 3) uint8; rotations (N, 3, 3) object frame → camera.
     Returns (classifier in eval mode, history of {epoch, loss, seconds, images_per_s})."""
     from meshpose.model.augment import augment_views, images_to_tensor, random_inplane_angles, resize_images
+    from meshpose.model.backgrounds import BackgroundAugmenter
     from meshpose.model.encoder import build_encoder
     from meshpose.model.trainer import resolve_device
     from meshpose.progress import progress_bar
@@ -478,6 +479,9 @@ def train_supervised(images: np.ndarray, rotations: np.ndarray, config, settings
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _schedule(config, epochs * steps))
         images_t = torch.from_numpy(np.ascontiguousarray(images))
         rotations_t = torch.from_numpy(np.asarray(rotations, np.float32))
+        backgrounds = (BackgroundAugmenter(images, config.background_aug, config.background_textures,
+                                           seed=config.seed + 1, device=device)
+                       if config.background_aug > 0 and n else None)
         history = []
         model.train()
         with progress_bar(progress_description, total=max(1, epochs * steps)) as advance:
@@ -488,8 +492,10 @@ def train_supervised(images: np.ndarray, rotations: np.ndarray, config, settings
                     if len(idx) < 2:  # BatchNorm
                         continue
                     angles = random_inplane_angles(len(idx), config.inplane_aug_deg, gen)
+                    alpha, texture = backgrounds(idx, gen) if backgrounds is not None else (None, None)
                     x, R = augment_views(images_to_tensor(images_t[idx], device), rotations_t[idx].to(device),
-                                         angles.to(device), config.color_jitter, gen)
+                                         angles.to(device), config.color_jitter, gen, alpha=alpha,
+                                         backgrounds=texture)
                     labels = _labels(R.detach().cpu().numpy(), bins)
                     logits = model(x)
                     loss = sum(F.cross_entropy(logits[name], torch.as_tensor(labels[name], device=device))

@@ -125,18 +125,32 @@ def images_to_tensor(images: np.ndarray | torch.Tensor, device=None) -> torch.Te
 
 
 def augment_views(images: torch.Tensor, R: torch.Tensor, angles: torch.Tensor, color_strength: float = 0.0,
-                  generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                  generator: torch.Generator | None = None, alpha: torch.Tensor | None = None,
+                  backgrounds: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The training augmentation of a batch of posed views, labels kept exact.
 
     Args:
         images: (B, 3, S, S) float in [0, 1]; R: (B, 3, 3) mesh → camera; angles: (B,) radians (0 = none).
         color_strength: :func:`color_jitter` strength; generator: CPU generator of the jitter draws.
+        alpha: optional (B, S, S) float foreground masks of the views (1 = object), rotated with the images.
+        backgrounds: optional (B, 3, S, S) float textures composited behind the rotated object (where alpha is
+            0, the rotation's uncovered corners included); a white texture (1.0) leaves an image as it was.
     Returns:
-        (images', R'): the images rotated counter-clockwise by ``angles`` (white fill) and jittered, and
-        ``R' = Rz(angles)·R`` so that every vertex projects onto its rotated image location.
+        (images', R'): the images rotated counter-clockwise by ``angles`` (white fill), composited over
+        ``backgrounds`` and jittered, and ``R' = Rz(angles)·R`` so that every vertex projects onto its rotated
+        image location.
     """
+    if (alpha is None) != (backgrounds is None):
+        raise ValueError("alpha and backgrounds go together")
     angles = angles.to(images.device, images.dtype)
-    if bool((angles != 0).any()):
+    rotate = bool((angles != 0).any())
+    if rotate:
         images = rotate_images(images, angles)
+    if backgrounds is not None:
+        alpha = alpha.to(images.device, images.dtype)
+        if rotate:
+            alpha = rotate_images(alpha[:, None], angles, fill=0.0)[:, 0]
+        a = alpha[:, None]
+        images = a * images + (1.0 - a) * backgrounds.to(images.device, images.dtype)
     images = color_jitter(images, color_strength, generator)
     return images, compose_inplane_rotation(R, angles.to(R.dtype))

@@ -6,7 +6,7 @@ is handed are what it learns from.
 
 One step, for a batch of views shuffled across meshes:
     1. augment: rotate each image by φ ~ U(±inplane_aug_deg) about its centre (white fill), R' = Rz(φ)·R;
-       optional colour jitter;
+       optional colour jitter; optionally a procedural texture behind the object (``background_aug``);
     2. F = Φ(images) (B, d, h, w);
     3. project the icosphere vertices with R' (uv, depth), o_k = precomputed depth-test visibility (in-plane
        rotation does not change depths) ∧ inside the image; f_k = F(p_k) (bilinear, unit norm);
@@ -35,6 +35,7 @@ from meshpose.model.augment import (
     resize_images,
     rotate_images,
 )
+from meshpose.model.backgrounds import BackgroundAugmenter
 from meshpose.model.camera import DEFAULT_DISTANCE, VirtualCamera, default_feature_stride
 from meshpose.model.encoder import MeshPoseEncoder, build_encoder
 from meshpose.model.losses import ClutterBank, background_loss, contrastive_vertex_loss, sample_clutter_features
@@ -98,6 +99,10 @@ class TrainConfig(BaseModel):
         "image", description="Resolution of the depth map rendered (once per view) for the visibility test.")
     inplane_aug_deg: float = Field(15.0, ge=0, le=180, description="In-plane rotation augmentation range (±deg).")
     color_jitter: float = Field(0.0, ge=0, le=1, description="Brightness/contrast/colour jitter strength (0 = off).")
+    background_aug: float = Field(
+        0.0, ge=0, le=1, description="Probability that a view is composited over a random procedural texture "
+                                     "(meshpose.model.backgrounds); 0 = the paper's white views.")
+    background_textures: int = Field(256, ge=1, description="Procedural textures generated for background_aug.")
     seed: int = Field(0, description="Seed of weights, bank init, shuffling and augmentation.")
     device: str = Field("auto", description="'auto' (CUDA when available), 'cpu', 'cuda', 'cuda:1', ...")
     deterministic: bool = Field(True, description="torch.use_deterministic_algorithms during training on CPU.")
@@ -278,6 +283,10 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
         visible_all = coverage_all = None
         static_background = sphere_background_cells(camera, sphere_radius, device=device)
 
+    backgrounds = (BackgroundAugmenter(images, config.background_aug, config.background_textures,
+                                       seed=config.seed + 1, device=device)
+                   if config.background_aug > 0 and n else None)
+
     optimizer = torch.optim.Adam(encoder.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = len(_batches(n, config.batch_size, torch.Generator().manual_seed(0))) if n else 0
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(config, config.epochs * steps_per_epoch))
@@ -292,8 +301,9 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
         for step, idx in enumerate(batches):
             b = len(idx)
             angles = random_inplane_angles(b, config.inplane_aug_deg, gen).to(device)
+            alpha, texture = backgrounds(idx, gen) if backgrounds is not None else (None, None)
             x, R = augment_views(images_to_tensor(images_t[idx], device), rotations_t[idx].to(device), angles,
-                                 config.color_jitter, gen)
+                                 config.color_jitter, gen, alpha=alpha, backgrounds=texture)
             ids = mesh_ids_t[idx].to(device)
 
             feature_map = encoder(x)
