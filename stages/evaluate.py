@@ -49,6 +49,9 @@ class Config(StageConfig):
                                                                                   "of grid in-plane rotations")
     top_k: int = Field(3, ge=1, description="hypotheses kept per image")
     refine_steps: int = Field(30, ge=0, description="gradient steps refining each of the top-k")
+    background_weight: float = Field(
+        0.0, ge=0, description="fast mode: weight of NeMo's clutter score (best match among the clutter features "
+                               "kept in training) subtracted from each vertex's similarity; 0 = off")
     max_images: int | None = Field(None, ge=1, description="evaluate only the first N test images")
     overlays: int = Field(6, ge=0, description="pose-overlay PNGs written for the first N test images")
 
@@ -84,7 +87,7 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     results: list[ProtocolMetrics] = []
     errors_by_protocol: dict[str, np.ndarray] = {}
     t0 = time.time()
-    hyps = estimator.estimate_all(encoder, mesh["features"], crops)
+    hyps = estimator.estimate_all(encoder, mesh["features"], crops, mesh["clutter"])
     seconds_per_image = (time.time() - t0) / len(crops)
     if "zero_annotation" in cfg.protocols:
         metrics, proto_rows, errs = zero_annotation(tests, hyps, base, base.category)
@@ -167,23 +170,30 @@ class PoseEstimatorRun:
             self.grid = PoseGrid.build(vertices, camera, np.arange(0.0, 360.0, cfg.azimuth_step_deg),
                                        _arange(cfg.elevation_deg), _arange(cfg.theta_deg))
 
-    def estimate_all(self, encoder, features: np.ndarray, crops: np.ndarray) -> list[list]:
-        """Top-k hypotheses (meshpose.model.pose_search.PoseHypothesis) per crop, best first."""
+    def estimate_all(self, encoder, features: np.ndarray, crops: np.ndarray,
+                     clutter: np.ndarray | None = None) -> list[list]:
+        """Top-k hypotheses (meshpose.model.pose_search.PoseHypothesis) per crop, best first.
+
+        features: (K, d) vertex features; crops: (N, S, S, 3) uint8; clutter: optional (C, d) clutter features
+        (used when ``background_weight`` > 0)."""
         from meshpose.model.trainer import extract_features
 
         feats = torch.as_tensor(np.asarray(features, np.float32))
+        use_clutter = self.cfg.background_weight > 0 and clutter is not None and len(clutter) > 0
+        clutter_t = torch.as_tensor(np.asarray(clutter, np.float32)) if use_clutter else None
         maps = extract_features(encoder, crops, batch_size=16)
         out = []
         for fmap in maps:
-            out.append(self._one(fmap, feats))
+            out.append(self._one(fmap, feats, clutter_t))
         return out
 
-    def _one(self, fmap: torch.Tensor, feats: torch.Tensor) -> list:
+    def _one(self, fmap: torch.Tensor, feats: torch.Tensor, clutter: torch.Tensor | None = None) -> list:
         if self.cfg.mode == "fast":
             from meshpose.model.pose_search import estimate_pose
 
             return estimate_pose(fmap, self.vertices, feats, self.camera, self.grid, top_k=self.cfg.top_k,
-                                 refine_steps=self.cfg.refine_steps)
+                                 refine_steps=self.cfg.refine_steps, clutter_features=clutter,
+                                 background_weight=self.cfg.background_weight)
         from meshpose.model.pose_reference import estimate_pose_reference
 
         return estimate_pose_reference(fmap, self.vertices, self.faces, feats, self.camera)
@@ -210,7 +220,8 @@ def upper_bound_hypotheses(ws: Workspace, params, base: BaseConfig, estimator: P
     train_cfg = trainer_config(TrainSection.from_params(params), base)
     result = train_with_progress(images, np.zeros(len(images), np.int64), rotations, train_cfg,
                                  "train upper bound", num_meshes=1)
-    return estimator.estimate_all(result.encoder, result.features[0].detach().cpu().numpy(), crops)
+    clutter = result.clutter_bank.features.detach().cpu().numpy() if result.clutter_bank is not None else None
+    return estimator.estimate_all(result.encoder, result.features[0].detach().cpu().numpy(), crops, clutter)
 
 
 # ------------------------------------------------------------------------------------------------ scoring
