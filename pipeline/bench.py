@@ -35,7 +35,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -1099,6 +1099,20 @@ OutOpt = Annotated[Path | None, typer.Option("--out", metavar="DIR", file_okay=F
 WorkspaceOpt = Annotated[Path, typer.Option("--workspace", "-w", metavar="DIR", file_okay=False,
                                             help="project root whose artifacts/bench/ receives the results")]
 FreshOpt = Annotated[bool, typer.Option("--fresh", help="delete the suite's variant workspaces first (no reuse)")]
+SetOpt = Annotated[list[str] | None, typer.Option(
+    "--set", metavar="SECTION.KEY=VALUE",
+    help="override a parameter in every variant, over the budget's own (repeatable; the suite's per-variant "
+         "counts still win), e.g. --set train.background_aug=0.5")]
+
+
+def with_sets(budget: Budget, sets: list[str] | None) -> Budget:
+    """The budget with ``sets`` appended to its overrides; unknown keys or bad values fail here, before any run."""
+    if not sets:
+        return budget
+    from pipeline.params import resolve_params
+
+    resolve_params(budget.preset, list(budget.sets) + list(sets))
+    return replace(budget, sets=tuple(budget.sets) + tuple(sets))
 
 
 def _out(out: Path | None, workspace: Path) -> Path:
@@ -1151,6 +1165,7 @@ def accuracy(
                                                                       "(default: the budget's, 7,20,50)")] = None,
     supervised: Annotated[bool, typer.Option("--supervised/--no-supervised",
                                              help="train the supervised classifier baseline")] = True,
+    sets: SetOpt = None,
     out: OutOpt = None,
     fresh: FreshOpt = False,
     workspace: WorkspaceOpt = Path("."),
@@ -1159,7 +1174,7 @@ def accuracy(
     few-shot k, the supervised classifier with the same k annotations, and the upper bound; Med / Acc10 / Acc30."""
     from stages.base import ConfigError
 
-    b = get_budget(budget)
+    b = with_sets(get_budget(budget), sets)
     cats = _split_list(categories, CATEGORIES, "--categories")
     bgs = _split_list(backgrounds, BACKGROUNDS, "--backgrounds")
     folder_bgs = _split_list(folder_backgrounds, BACKGROUNDS, "--folder-backgrounds")
@@ -1183,7 +1198,7 @@ def accuracy(
         CATEGORIES) else None), ("--backgrounds", backgrounds if backgrounds != ",".join(BACKGROUNDS) else None),
         ("--folder-backgrounds", folder_backgrounds if folder_backgrounds != "white" else None),
         ("--test-shapes", test_shapes or []), ("--train-shapes", train_shapes or []), ("--k", k),
-        ("--no-supervised", not supervised)])
+        ("--no-supervised", not supervised), ("--set", sets or [])])
     result = run_accuracy(b, o, settings, ks, with_supervised=supervised, fresh=fresh, say=_say, command=command)
     _finish(result, o, "accuracy")
 
@@ -1195,6 +1210,7 @@ def ablation(
     = ",".join(ABLATION_TABLES),
     category: Annotated[str, typer.Option(metavar="NAME", help=f"category ({', '.join(CATEGORIES)})")] = "car",
     background: Annotated[str, typer.Option(metavar="NAME", help="white or clutter")] = "white",
+    sets: SetOpt = None,
     out: OutOpt = None,
     fresh: FreshOpt = False,
     workspace: WorkspaceOpt = Path("."),
@@ -1204,12 +1220,13 @@ def ablation(
     chosen = _split_list(tables, ABLATION_TABLES, "--tables")
     _split_list(category, CATEGORIES, "--category")
     _split_list(background, BACKGROUNDS, "--background")
-    b = get_budget(budget)
+    b = with_sets(get_budget(budget), sets)
     o = _out(out, workspace)
     command = _command("ablation", [("--budget", budget), ("--tables", tables if tables != ",".join(ABLATION_TABLES)
                                                                      else None),
                                     ("--category", category if category != "car" else None),
-                                    ("--background", background if background != "white" else None)])
+                                    ("--background", background if background != "white" else None),
+                                    ("--set", sets or [])])
     result = run_ablation(b, o, chosen, category, background, fresh=fresh, say=_say, command=command)
     _finish(result, o, "ablation")
 

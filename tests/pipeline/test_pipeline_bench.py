@@ -35,6 +35,15 @@ def test_bad_options_fail_cleanly(cli, tmp_path):
     assert result.exit_code == 2 and "CATEGORY=DIR" in result.output
 
 
+def test_set_overrides_reach_every_variant_and_bad_keys_fail_first(cli, tmp_path):
+    budget = B.with_sets(B.BUDGETS["smoke"], ["train.background_aug=0.5"])
+    assert budget.sets[-1] == "train.background_aug=0.5" and budget.sets[:-1] == B.BUDGETS["smoke"].sets
+    assert B.with_sets(B.BUDGETS["smoke"], None) is B.BUDGETS["smoke"]
+    result = cli("bench", "ablation", "--budget", "smoke", "--set", "train.no_such_key=1", "--out", tmp_path)
+    assert result.exit_code == 2 and "no_such_key" in result.output
+    assert not (tmp_path / "ablation").exists()  # failed before any variant ran
+
+
 def test_stage_keys_cover_upstream_params_only():
     from pipeline.params import resolve_params
 
