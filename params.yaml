@@ -85,6 +85,8 @@ train:
   visibility_render: image
   inplane_aug_deg: 15.0
   color_jitter: 0.0
+  background_aug: 0.0
+  background_textures: 256
   seed: 0
   device: auto
   deterministic: true
@@ -104,5 +106,6 @@ evaluate:
   theta_deg: [-45.0, 45.0, 7.5]
   top_k: 3
   refine_steps: 30
+  background_weight: 0.0
   max_images: null
   overlays: 6
