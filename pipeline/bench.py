@@ -480,12 +480,20 @@ def _fmt(value, digits: int = 2, pct: bool = False) -> str:
     return f"{value:.{digits}f}"
 
 
+def _mean_over_aligners(row: dict | None) -> float | None:
+    """Acc30 averaged over every choice of the zero-annotation aligner image (None for other protocols)."""
+    over = (row or {}).get("acc30_over_aligners")
+    return over[0] if over else None
+
+
 def _cell(row: dict | None) -> str:
     if row is None:
         return "–"
     if "error" in row:
         return "error"
-    return f"{_fmt(row.get('median_deg'), 1)} / {_fmt(row.get('acc10'))} / {_fmt(row.get('acc30'))}"
+    text = f"{_fmt(row.get('median_deg'), 1)} / {_fmt(row.get('acc10'))} / {_fmt(row.get('acc30'))}"
+    mean = _mean_over_aligners(row)
+    return text if mean is None else f"{text} ({_fmt(mean)})"
 
 
 def _header(title: str, result: dict[str, Any]) -> list[str]:
@@ -636,7 +644,9 @@ def accuracy_markdown(result: dict[str, Any]) -> str:
     ks = [1] + [k for k in result["few_shot_k"]]
     lines = _header("pipeline bench accuracy: the paper's Table 1 on our data", result)
     lines += [f"- {n}" for n in result["notes"]] + [""]
-    lines += ["Cells: median error ° / Acc10 / Acc30.", ""]
+    lines += ["Cells: median error ° / Acc10 / Acc30; zero-annotation cells add (Acc30 mean over every choice of the "
+              "aligner image): one seed-drawn aligner whose own prediction is wrong turns every other prediction.",
+              ""]
     lines += ["| setting | method | " + " | ".join(f"{k} ({'zero-annotation' if k == 1 else 'few-shot'})"
                                                  for k in ks) + " |",
               "|---|---|" + "---|" * len(ks)]
@@ -795,16 +805,17 @@ def ablation_markdown(result: dict[str, Any]) -> str:
     for group in groups:
         mine = [r for r in result["rows"] if (r["table"], r["variable"]) == group]
         lines += [f"## {_TABLE_TITLES.get(group, group[1])}", "",
-                  f"| {group[1]} | zero-annotation median ° | Acc10 | Acc30 | upper bound median ° | Acc10 | Acc30 "
-                  "| seconds |", "|---|---|---|---|---|---|---|---|"]
+                  f"| {group[1]} | zero-annotation median ° | Acc10 | Acc30 | Acc30 mean over aligners "
+                  "| upper bound median ° | Acc10 | Acc30 | seconds |", "|---|---|---|---|---|---|---|---|---|"]
         for value in dict.fromkeys(r["value"] for r in mine):
             za = next((r for r in mine if r["value"] == value and r["method"] == "ours"), None)
             ub = next((r for r in mine if r["value"] == value and r["method"] == "upper_bound"), None)
             if za is not None and "error" in za:
-                lines.append(f"| {value} | error: {za['error']} | | | | | | |")
+                lines.append(f"| {value} | error: {za['error']} | | | | | | | |")
                 continue
             lines.append(f"| {value} | {_fmt((za or {}).get('median_deg'), 1)} | {_fmt((za or {}).get('acc10'), 3)} "
-                         f"| {_fmt((za or {}).get('acc30'), 3)} | {_fmt((ub or {}).get('median_deg'), 1)} | "
+                         f"| {_fmt((za or {}).get('acc30'), 3)} | {_fmt(_mean_over_aligners(za), 3)} "
+                         f"| {_fmt((ub or {}).get('median_deg'), 1)} | "
                          f"{_fmt((ub or {}).get('acc10'), 3)} | {_fmt((ub or {}).get('acc30'), 3)} | "
                          f"{(za or {}).get('seconds', '–')} |")
         lines.append("")
@@ -827,6 +838,9 @@ def ablation_png(result: dict[str, Any], path: Path) -> None:
             for metric, colour in (("acc30", "C0"), ("acc10", "C1")):
                 ax.plot(xs, [p[1][metric] for p in pts], style, color=colour,
                         label=f"{'zero-annotation' if method == 'ours' else 'upper bound'} {metric}")
+            means = [_mean_over_aligners(p[1]) for p in pts]
+            if method == "ours" and all(m is not None for m in means):
+                ax.plot(xs, means, ":^", color="C2", label="zero-annotation acc30, mean over aligners")
         if group[0] in ("views", "instances"):
             ax.set_xscale("symlog", linthresh=1)
         ax.set_title(_TABLE_TITLES.get(group, group[1]), fontsize=9)

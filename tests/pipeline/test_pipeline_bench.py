@@ -167,3 +167,18 @@ def test_speed_suite(cli, tmp_path):
     md = (tmp_path / "speed.md").read_text()
     assert "speed ratio" in md and "rasteriser" in md and "sampler overhead" in md
     assert _png(tmp_path / "speed.png")
+
+
+def test_tables_show_the_mean_over_aligners_beside_the_seed_drawn_one():
+    za = {"table": "views", "variable": "views per object", "value": 5, "method": "ours", "median_deg": 170.0,
+          "acc10": 0.0, "acc30": 0.0, "acc30_over_aligners": [0.9, 0.0, 0.96], "seconds": 1.0}
+    ub = {"table": "views", "variable": "views per object", "value": 5, "method": "upper_bound", "median_deg": 9.0,
+          "acc10": 0.5, "acc30": 0.95}
+    result = {"command": "pipeline bench ablation", "date": "2026-12-13", "seconds": 60.0,
+              "budget": {"name": "smoke", "description": "test"},
+              "machine": {"processor": "x", "cpus": 2, "torch": "2.13.0", "torch_threads": 2, "omp_wait_policy": None},
+              "notes": [], "rows": [za, ub]}
+    md = B.ablation_markdown(result)
+    assert "Acc30 mean over aligners" in md
+    assert "| 5 | 170.0 | 0.000 | 0.000 | 0.900 | 9.0 | 0.500 | 0.950 | 1.0 |" in md
+    assert B._cell(za).endswith("(0.90)") and "(" not in B._cell(ub)
