@@ -54,7 +54,7 @@ def foreground_masks(images: np.ndarray, tolerance: int = 24, erode_px: int = 1)
 
 
 def _smooth_noise(size: int, rng: np.random.Generator) -> np.ndarray:
-    """(S, S, 3) float32 in [0, 1]: two to four octaves of bilinearly upsampled colour noise."""
+    """(S, S, 3) float32 in [0, 1]: two to four octaves of bicubically upsampled colour noise."""
     field = np.zeros((size, size, 3), np.float32)
     weight = 0.0
     for octave in range(int(rng.integers(2, 5))):
