@@ -117,13 +117,34 @@ def predict(
     mode: Annotated[str, typer.Option(help="'fast' (grid + refinement) or 'reference' (NeMo-style, slow)")]
     = "fast",
     device: Annotated[str, typer.Option(help="'cpu', 'cuda' or 'auto'")] = "cpu",
+    crop_fit: Annotated[str | None, typer.Option(
+        "--crop-fit", metavar="F[,F...]",
+        help="the box's long side as a fraction of the crop; several: try each, keep the best-scoring crop "
+             "(default: 0.50…0.90 in fast mode, 0.78 in reference mode)")] = None,
 ) -> None:
     from pipeline.cli import guarded
 
-    guarded(_predict)(images, model, out, top_k, parse_box(box), read_alignment(alignment), mode, device)
+    guarded(_predict)(images, model, out, top_k, parse_box(box), read_alignment(alignment), mode, device,
+                      parse_fits(crop_fit))
 
 
-def _predict(images: list[Path], model: Path, out: Path, top_k: int, box, alignment, mode: str, device: str) -> None:
+def parse_fits(text: str | None) -> tuple[float, ...] | None:
+    """``--crop-fit`` "0.7" or "0.6,0.7,0.8" → floats; None stays None (the estimator's default)."""
+    if text is None:
+        return None
+    from stages.base import ConfigError
+
+    try:
+        fits = tuple(float(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise ConfigError(f"--crop-fit {text!r}: expected numbers, e.g. 0.78 or 0.6,0.7,0.8") from None
+    if not fits or not all(0.05 <= f <= 1.5 for f in fits):
+        raise ConfigError(f"--crop-fit {text!r}: every fit must be in [0.05, 1.5]")
+    return fits
+
+
+def _predict(images: list[Path], model: Path, out: Path, top_k: int, box, alignment, mode: str, device: str,
+             crop_fit: tuple[float, ...] | None = None) -> None:
     import cv2
     import numpy as np
 
@@ -139,7 +160,7 @@ def _predict(images: list[Path], model: Path, out: Path, top_k: int, box, alignm
     paths = expand_images(images)
     if not paths:
         raise ConfigError("no images given (folders hold no .png/.jpg/... files)")
-    estimator = PoseEstimator.load(model, mode=_mode(mode), alignment=alignment, device=device)
+    estimator = PoseEstimator.load(model, mode=_mode(mode), alignment=alignment, device=device, crop_fit=crop_fit)
     out.mkdir(parents=True, exist_ok=True)
     frame = "object frame (aligned)" if alignment is not None else "learned category frame"
     rows: list[PredictRow] = []

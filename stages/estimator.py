@@ -7,8 +7,11 @@ category neural mesh) and builds the pose grid once; ``predict(image)`` then
    ``threshold`` segmenter when its border is mostly white (a product shot, a synthetic render), else with
    ``grabcut`` started from a centred box (5 % margin), and the box is the mask's bounding box;
 2. **crops** it the way ``evaluate`` crops real test images: centred on the box centre, the box's long side
-   scaled to ``CROP_FIT`` = 0.78 of the virtual camera's image (the fit of the training crops, 200/256), white
-   outside the photo, anti-aliased when downscaling; the background inside the crop is kept;
+   scaled to a fraction ("fit") of the virtual camera's image, white outside the photo, anti-aliased when
+   downscaling; the background inside the crop is kept. A box's size depends on the viewpoint (a car seen from
+   the front has a shorter box than from the side), so the fast mode tries every fit of ``FIT_SEARCH`` (0.50 …
+   0.90) and keeps the crop whose best hypothesis scores highest; reference mode uses ``CROP_FIT`` = 0.78 (the
+   fit of the training crops, 200/256);
 3. **estimates** the pose by render-and-compare against the category mesh (``mode='fast'``: the precomputed
    grid + gradient refinement of the best distinct poses; ``'reference'``: NeMo-style rasterised search) and
    returns the top-k :class:`PoseHypothesis`, best first.
@@ -52,12 +55,14 @@ from schemas.parquet import ArtifactError
 from stages.checkpoints import load_encoder
 
 __all__ = ["PoseEstimator", "PoseHypothesis", "Prediction", "CropInfo", "ObjectNotFoundError",
-           "CATEGORY_HALF_EXTENTS", "DEFAULT_HALF_EXTENT", "CROP_FIT", "WHITE_BORDER_FRACTION", "as_rgb",
+           "CATEGORY_HALF_EXTENTS", "DEFAULT_HALF_EXTENT", "CROP_FIT", "FIT_SEARCH", "WHITE_BORDER_FRACTION", "as_rgb",
            "is_white_background", "locate_object", "crop_object", "resolve_model_dir", "check_rotation"]
 
 Box = tuple[float, float, float, float]
 
 CROP_FIT = 0.78  # box long side / virtual image side (evaluate's real-data crop; 200/256 of the training crops)
+# Fits tried by the fast mode (BENCHMARKS.md "Predict": box-crop acc30 0.56 at 0.78 alone, 0.92 with the search)
+FIT_SEARCH: tuple[float, ...] = tuple(round(0.50 + 0.04 * i, 2) for i in range(11))
 WHITE_BORDER_FRACTION = 0.8  # border pixels that must be near-white (≥ 235 in every channel) for 'threshold'
 WHITE_LEVEL = 235
 DEFAULT_HALF_EXTENT = (0.25, 0.5, 0.2)
@@ -89,6 +94,7 @@ class CropInfo:
         camera: the virtual camera of the crop (image_size S, focal_px, distance).
         image_shape: (H, W) of the original image.
         mask: (H, W) bool segmentation mask when segmented, else None.
+        fit: the box's long side as a fraction of the crop's side (the one chosen when several were tried).
     """
 
     box: Box
@@ -97,6 +103,7 @@ class CropInfo:
     camera: VirtualCamera
     image_shape: tuple[int, int]
     mask: np.ndarray | None = field(default=None, repr=False, compare=False)
+    fit: float | None = None
 
     @property
     def focal_px(self) -> float:
@@ -124,7 +131,8 @@ class CropInfo:
                 "crop_scale": float(self.transform.scale),
                 "crop_offset": [float(self.transform.offset_u), float(self.transform.offset_v)],
                 "crop_size": int(self.camera.image_size), "focal_px": float(self.focal_px),
-                "principal": list(self.principal), "distance": float(self.camera.distance)}
+                "principal": list(self.principal), "distance": float(self.camera.distance),
+                "fit": None if self.fit is None else float(self.fit)}
 
 
 @dataclass
@@ -268,7 +276,7 @@ class PoseEstimator:
                  features: np.ndarray, *, mode: Literal["fast", "reference"] = "fast", grid: PoseGrid | None = None,
                  refine_steps: int = 30, alignment=None, category: str | None = None,
                  extent: tuple[float, float, float] | None = None, model_dir: Path | None = None,
-                 crop_fit: float = CROP_FIT):
+                 crop_fit: float | tuple[float, ...] | list[float] | None = None):
         if mode not in ("fast", "reference"):
             raise ValueError(f"mode must be 'fast' or 'reference', got {mode!r}")
         if mode == "fast" and grid is None:
@@ -283,14 +291,18 @@ class PoseEstimator:
         self.extent = tuple(float(e) for e in (extent or CATEGORY_HALF_EXTENTS.get(category or "",
                                                                                     DEFAULT_HALF_EXTENT)))
         self.model_dir = model_dir
-        if not 0.05 <= crop_fit <= 1.5:
-            raise ValueError(f"crop_fit must be in [0.05, 1.5], got {crop_fit}")
-        self.crop_fit = float(crop_fit)
+        if crop_fit is None:
+            crop_fit = FIT_SEARCH if mode == "fast" else CROP_FIT
+        fits = tuple(float(f) for f in (crop_fit if isinstance(crop_fit, (tuple, list)) else (crop_fit,)))
+        if not fits or not all(0.05 <= f <= 1.5 for f in fits):
+            raise ValueError(f"crop_fit must be one or more values in [0.05, 1.5], got {crop_fit}")
+        self.crop_fits = fits
 
     @classmethod
     def load(cls, model_dir: str | Path, mode: Literal["fast", "reference"] = "fast", grid=None,
              refine_steps: int = 30, alignment=None, device: str = "cpu",
-             extent: tuple[float, float, float] | None = None, crop_fit: float = CROP_FIT) -> PoseEstimator:
+             extent: tuple[float, float, float] | None = None,
+             crop_fit: float | tuple[float, ...] | list[float] | None = None) -> PoseEstimator:
         """Read a trained model and build the pose grid once.
 
         Args:
@@ -304,7 +316,9 @@ class PoseEstimator:
             alignment: optional 3×3 rotation A (learned frame ← object frame, ``R_object = R·A``).
             device: 'cpu', 'cuda', 'auto'.
             extent: half-extents of the overlay box; default from the model's category.
-            crop_fit: the box's long side as a fraction of the virtual image (default 0.78, as evaluate).
+            crop_fit: the box's long side as a fraction of the virtual image: one value, or several to try
+                (the crop whose best hypothesis scores highest wins); None → ``FIT_SEARCH`` in fast mode,
+                ``CROP_FIT`` (0.78, as evaluate) in reference mode.
         """
         from meshpose.model.trainer import resolve_device
 
@@ -357,9 +371,12 @@ class PoseEstimator:
         if box is not None and downscale != 1.0:
             box = tuple(float(b) * downscale for b in box)
         box_px, located_by, mask = locate_object(rgb, box)
-        crop, transform = crop_object(rgb, box_px, self.camera, self.crop_fit)
-        info = CropInfo(box_px, located_by, transform, self.camera, rgb.shape[:2], mask)
-        hyps = self.estimate_crops(crop[None], top_k)[0]
+        candidates = [crop_object(rgb, box_px, self.camera, fit) for fit in self.crop_fits]
+        per_fit = self.estimate_crops(np.stack([crop for crop, _ in candidates]), top_k)
+        best = max(range(len(per_fit)), key=lambda i: per_fit[i][0].score if per_fit[i] else -np.inf)
+        info = CropInfo(box_px, located_by, candidates[best][1], self.camera, rgb.shape[:2], mask,
+                        fit=self.crop_fits[best])
+        hyps = per_fit[best]
         A = self.alignment if alignment is None else check_rotation(alignment)
         if A is not None:
             hyps = [aligned(h, A) for h in hyps]
@@ -395,15 +412,14 @@ class PoseEstimator:
         """(H, W, 3) uint8 RGB copy of ``image`` with ``hypothesis`` drawn in the original image's pixels: the
         frame's axes (x red, y green, z blue) and the box of half-extents ``self.extent``.
 
-        ``crop_info``: from :meth:`estimate` (``Prediction.crop``); None → the object is located again.
+        ``crop_info``: from :meth:`estimate` (``Prediction.crop``); None → estimated again (the crop depends on
+        the fit the estimate chooses).
         ``label``: text written at the top left (default: score and angles in degrees; '' for none)."""
         from meshpose.viz import draw_pose_axes
 
         rgb, _ = as_rgb(image)
         if crop_info is None:
-            box, how, mask = locate_object(rgb)
-            transform = crop_object(rgb, box, self.camera, self.crop_fit)[1]
-            crop_info = CropInfo(box, how, transform, self.camera, rgb.shape[:2], mask)
+            crop_info = self.estimate(rgb, top_k=1).crop
         if tuple(rgb.shape[:2]) != tuple(crop_info.image_shape):
             raise ValueError(f"image is {rgb.shape[:2]} but the crop was made on {crop_info.image_shape}")
         H, W = rgb.shape[:2]

@@ -107,3 +107,12 @@ def test_no_usable_image_exits_1_and_bad_options_exit_2(cli, workspace, tmp_path
     assert not (tmp_path / "o" / "predictions.parquet").exists()
     assert cli("predict", white, "--model", tmp_path / "missing").exit_code == 2
     assert cli("predict", white, "--model", workspace, "--box", "1,2,3").exit_code == 2
+    assert cli("predict", white, "--model", workspace, "--crop-fit", "0.7,x").exit_code == 2
+    assert cli("predict", white, "--model", workspace, "--crop-fit", "3").exit_code == 2
+
+
+def test_crop_fit_option_fixes_the_fit(cli, workspace, images, tmp_path):
+    result = cli("predict", images[0], "--model", workspace, "--out", tmp_path, "--top-k", "1", "--crop-fit", "0.66")
+    assert result.exit_code == 0, result.output
+    record = json.loads((tmp_path / f"{images[0].stem}_pose.json").read_text())
+    assert record["crop"]["fit"] == 0.66

@@ -114,6 +114,35 @@ def test_load_takes_a_workspace_root_and_checks_the_grid_camera(workspace):
         PoseEstimator.load(workspace / "nothing_here")
     with pytest.raises(ValueError, match="crop_fit"):
         PoseEstimator.load(workspace, grid=COARSE, crop_fit=0.0)
+    with pytest.raises(ValueError, match="crop_fit"):
+        PoseEstimator.load(workspace, grid=COARSE, crop_fit=[])
+
+
+def test_fit_search_keeps_the_crop_whose_best_hypothesis_scores_highest(estimator, workspace, test_rows, monkeypatch):
+    from stages.estimator import FIT_SEARCH
+
+    assert estimator.crop_fits == FIT_SEARCH  # fast mode searches by default
+    real = PoseEstimator.estimate_crops
+    seen = {}
+
+    def rescored(self, crops, top_k=3):
+        out = real(self, crops, top_k)
+        seen["n"] = len(crops)
+        # make the fourth fit the best, whatever the model says
+        return [[type(h)(h.rotation, h.azimuth, h.elevation, h.theta, h.score + (10.0 if i == 3 else 0.0))
+                 for h in hyps] for i, hyps in enumerate(out)]
+
+    monkeypatch.setattr(PoseEstimator, "estimate_crops", rescored)
+    image = cv2.cvtColor(cv2.imread(str(workspace / test_rows[0].path)), cv2.COLOR_BGR2RGB)
+    pred = estimator.estimate(image)
+    assert seen["n"] == len(FIT_SEARCH)
+    assert pred.crop.fit == FIT_SEARCH[3] and pred.crop.to_dict()["fit"] == FIT_SEARCH[3]
+    x0, y0, x1, y1 = pred.crop.box
+    assert pred.crop.transform.scale == pytest.approx(FIT_SEARCH[3] * estimator.camera.image_size
+                                                      / max(x1 - x0, y1 - y0))
+    single = PoseEstimator.load(workspace, grid=COARSE, refine_steps=5, crop_fit=0.78)
+    assert single.crop_fits == (0.78,) and single.estimate(image).crop.fit == 0.78
+    assert seen["n"] == 1
 
 
 # ------------------------------------------------------------------------------------------------ overlay
