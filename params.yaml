@@ -60,6 +60,7 @@ superres:
   tile_size: 256
 train:
   encoder: resnet_tiny
+  encoder_weights: null
   d: 128
   stride: null
   image_size: 128

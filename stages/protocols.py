@@ -471,7 +471,8 @@ def train_supervised(images: np.ndarray, rotations: np.ndarray, config, settings
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(config.seed)
         gen = torch.Generator().manual_seed(config.seed)
-        encoder = build_encoder(config.encoder, d=config.d, stride=config.resolved_stride())
+        encoder = build_encoder(config.encoder, d=config.d, stride=config.resolved_stride(),
+                                weights=config.encoder_weights)
         model = PoseClassifier(encoder, {n: b.count for n, b in bins.items()}).to(device)
         optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         n = len(images)

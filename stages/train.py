@@ -48,6 +48,13 @@ class Config(StageConfig, TrainConfig):
     def _known_device(cls, v: str) -> str:
         return check_device(v)
 
+    @field_validator("encoder_weights")
+    @classmethod
+    def _weights_file_exists(cls, v: str | None) -> str | None:
+        if v is not None and not Path(v).expanduser().is_file():
+            raise ValueError(f"encoder_weights: no such file {v!r} (a torchvision-layout .pth state dict)")
+        return v
+
     orbit_calibration: bool = Field(
         True, description="estimate each view set's input elevation, roll and scale from its silhouettes and use "
                           "the true Zero-1-to-3 orbit in an upright frame; false = the paper's P_y = I")

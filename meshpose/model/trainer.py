@@ -63,6 +63,9 @@ class TrainConfig(BaseModel):
 
     encoder: Literal["resnet18", "resnet50", "resnet_tiny"] = Field(
         "resnet18", description="Backbone of the encoder Φ (torchvision layout; resnet_tiny for CPU presets).")
+    encoder_weights: str | None = Field(
+        None, description="Optional torchvision-layout state dict (.pth, read with weights_only=True) that "
+                          "initialises the backbone, e.g. ImageNet weights; None = random initialisation.")
     d: int = Field(128, ge=1, description="Feature dimension of the encoder output and of the vertex features.")
     stride: int | None = Field(
         None, description="Encoder output stride in pixels (4 or 8); None = 4 for image_size ≤ 128, else 8.")
@@ -257,7 +260,8 @@ def train_neural_meshes(
 def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank, progress, device) -> TrainResult:
     gen = torch.Generator().manual_seed(config.seed)
     if encoder is None:
-        encoder = build_encoder(config.encoder, d=config.d, stride=config.resolved_stride())
+        encoder = build_encoder(config.encoder, d=config.d, stride=config.resolved_stride(),
+                                weights=config.encoder_weights)
     encoder = encoder.to(device)
     camera = make_camera(config, stride=encoder.stride)
     if bank is None:

@@ -91,3 +91,29 @@ def test_rejects_bad_inputs():
         train_neural_meshes(images, np.array([0, 0]), R[:1], config)
     with pytest.raises(ValueError):
         TrainConfig(unknown_field=1)
+
+
+def test_encoder_weights_initialise_the_backbone(tmp_path):
+    from meshpose.model.resnet import RESNET_BUILDERS
+
+    donor = RESNET_BUILDERS["resnet_tiny"](include_fc=False)
+    torch.nn.init.constant_(donor.conv1.weight, 0.125)
+    path = tmp_path / "tiny.pth"
+    torch.save(donor.state_dict(), path)
+    R = toy_poses(4, seed=1)
+    images = np.full((4, 32, 32, 3), 200, np.uint8)
+    config = TrainConfig(encoder="resnet_tiny", d=16, image_size=32, epochs=0, device="cpu", encoder_weights=str(path))
+    result = train_neural_meshes(images, np.zeros(4, np.int64), R, config, num_meshes=1)
+    assert torch.equal(result.encoder.backbone.conv1.weight, donor.conv1.weight)
+    random = train_neural_meshes(images, np.zeros(4, np.int64), R, config.model_copy(update={"encoder_weights": None}),
+                                 num_meshes=1)
+    assert not torch.equal(random.encoder.backbone.conv1.weight, donor.conv1.weight)
+
+
+def test_train_stage_names_a_missing_weights_file(tmp_path):
+    from stages.train import Config
+
+    with pytest.raises(ValueError, match="nope.pth"):
+        Config(encoder_weights=str(tmp_path / "nope.pth"))
+    (tmp_path / "w.pth").write_bytes(b"x")
+    assert Config(encoder_weights=str(tmp_path / "w.pth")).encoder_weights.endswith("w.pth")
