@@ -54,7 +54,8 @@ def main() -> None:
     report("evaluate: known centre and scale", np.array([h[0].rotation for h in known]), G, k)
     per_fit = {}
     for fit in fits:
-        crops = np.stack([crop_object(image, box, cam, fit)[0] for image, box in zip(tests["images"], boxes)])
+        crops = np.stack([crop_object(image, box, cam, fit)[0]
+                          for image, box in zip(tests["images"], boxes, strict=True)])
         per_fit[fit] = est.estimate_crops(crops, 1)
         report(f"box, fit {fit:.2f}", np.array([h[0].rotation for h in per_fit[fit]]), G, k)
     best = [max(fits, key=lambda f: per_fit[f][i][0].score) for i in range(len(G))]

@@ -127,7 +127,7 @@ class BackgroundBank:
         picked = []
         for i in range(count):
             t = self.textures[idx[i], :, y0[i]:y0[i] + self.crop, x0[i]:x0[i] + self.crop]
-            dims = [d for d, f in zip((1, 2), flips[i].tolist()) if f]
+            dims = [d for d, f in zip((1, 2), flips[i].tolist(), strict=True) if f]
             picked.append(t.flip(dims) if dims else t)
         return torch.stack(picked).to(self.device).float().div_(255.0)
 

@@ -20,7 +20,8 @@ def test_clutter_features_reach_the_search_only_when_weighted(monkeypatch, weigh
         return []
 
     monkeypatch.setattr(pose_search, "estimate_pose", fake_search)
-    monkeypatch.setattr(trainer, "extract_features", lambda encoder, crops, batch_size: torch.zeros(len(crops), 4, 8, 8))
+    monkeypatch.setattr(trainer, "extract_features",
+                        lambda encoder, crops, batch_size: torch.zeros(len(crops), 4, 8, 8))
     vertices, faces = make_icosphere(1, 0.55)
     cfg = Config(background_weight=weight, azimuth_step_deg=90.0, elevation_deg=(0.0, 0.0, 10.0),
                  theta_deg=(0.0, 0.0, 10.0))
