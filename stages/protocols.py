@@ -462,7 +462,7 @@ def train_supervised(images: np.ndarray, rotations: np.ndarray, config, settings
     from meshpose.model.augment import augment_views, images_to_tensor, random_inplane_angles, resize_images
     from meshpose.model.backgrounds import BackgroundAugmenter
     from meshpose.model.encoder import build_encoder
-    from meshpose.model.trainer import resolve_device
+    from meshpose.model.trainer import lr_schedule_lambda, resolve_device
     from meshpose.progress import progress_bar
 
     bins = _bins(settings)
@@ -477,7 +477,7 @@ def train_supervised(images: np.ndarray, rotations: np.ndarray, config, settings
         optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         n = len(images)
         steps = -(-n // config.batch_size)
-        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _schedule(config, epochs * steps))
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_schedule_lambda(config, epochs * steps))
         images_t = torch.from_numpy(np.ascontiguousarray(images))
         rotations_t = torch.from_numpy(np.asarray(rotations, np.float32))
         backgrounds = (BackgroundAugmenter(images, config.background_aug, config.background_textures,
@@ -513,17 +513,6 @@ def train_supervised(images: np.ndarray, rotations: np.ndarray, config, settings
                                 "images_per_s": seen / seconds if seconds > 0 else float("nan")})
         model.eval()
     return model, history
-
-
-def _schedule(config, total_steps: int):
-    """The trainer's LR schedules (meshpose.model.trainer): cosine to lr·lr_min_ratio, ×0.1 steps, or constant."""
-    if config.lr_schedule == "constant" or total_steps <= 1:
-        return lambda step: 1.0
-    if config.lr_schedule == "step":
-        milestones = (int(0.6 * total_steps), int(0.85 * total_steps))
-        return lambda step: 0.1 ** sum(step >= m for m in milestones)
-    lo = config.lr_min_ratio
-    return lambda step: lo + (1.0 - lo) * 0.5 * (1.0 + math.cos(math.pi * min(step, total_steps) / total_steps))
 
 
 @dataclass

@@ -156,7 +156,9 @@ def make_camera(config: TrainConfig, stride: int | None = None) -> VirtualCamera
                          distance=config.camera_distance, feature_stride=stride or config.resolved_stride())
 
 
-def _lr_lambda(config: TrainConfig, total_steps: int) -> Callable[[int], float]:
+def lr_schedule_lambda(config: TrainConfig, total_steps: int) -> Callable[[int], float]:
+    """``LambdaLR`` factor of step (0-based) for ``config.lr_schedule`` over ``total_steps``: per-step cosine from 1
+    to ``lr_min_ratio``, ×0.1 at 60 % and 85 % of training, or constant 1."""
     if config.lr_schedule == "constant" or total_steps <= 1:
         return lambda step: 1.0
     if config.lr_schedule == "step":
@@ -293,7 +295,8 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
 
     optimizer = torch.optim.Adam(encoder.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = len(_batches(n, config.batch_size, torch.Generator().manual_seed(0))) if n else 0
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(config, config.epochs * steps_per_epoch))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer,
+                                                  lr_schedule_lambda(config, config.epochs * steps_per_epoch))
 
     history: list[dict] = []
     encoder.train()
