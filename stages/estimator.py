@@ -44,7 +44,7 @@ import cv2
 import numpy as np
 import torch
 
-from meshpose.backends.crop import CropTransform, mask_bbox
+from meshpose.backends.crop import CropTransform, mask_bbox, warp_to_canvas
 from meshpose.geometry.pose import project_points, rotmat_to_pascal_pose
 from meshpose.imageio import read_image_rgb
 from meshpose.model.camera import VirtualCamera
@@ -207,21 +207,7 @@ def crop_object(image: np.ndarray, box: Box, camera: VirtualCamera, fit: float =
     s = fit * S / max(x1 - x0, y1 - y0)
     cu, cv = (x0 + x1) / 2.0, (y0 + y1) / 2.0
     transform = CropTransform(s, S / 2.0 - s * cu, S / 2.0 - s * cv)
-    src = image
-    if s < 0.8:
-        # blur only what lands on the canvas (plus a margin): large photos stay cheap
-        margin = int(np.ceil(3 * 0.4 / s)) + 2
-        lo_u, lo_v = transform.invert([0.0, 0.0])
-        hi_u, hi_v = transform.invert([float(S), float(S)])
-        r0, r1 = max(int(lo_v) - margin, 0), min(int(np.ceil(hi_v)) + margin, image.shape[0])
-        c0, c1 = max(int(lo_u) - margin, 0), min(int(np.ceil(hi_u)) + margin, image.shape[1])
-        src = image.copy()
-        if r1 > r0 and c1 > c0:
-            region = np.ascontiguousarray(image[r0:r1, c0:c1])
-            src[r0:r1, c0:c1] = cv2.GaussianBlur(region, (0, 0), 0.4 / s, borderType=cv2.BORDER_REPLICATE)
-    crop = cv2.warpAffine(src, transform.cv2_matrix(), (S, S), flags=cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=(255, 255, 255))
-    return crop, transform
+    return warp_to_canvas(image, transform, S, blur_below=0.8), transform
 
 
 def check_rotation(A, what: str = "alignment") -> np.ndarray:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["CropTransform", "crop_on_white", "mask_bbox"]
+__all__ = ["CropTransform", "crop_on_white", "mask_bbox", "warp_to_canvas"]
 
 
 @dataclass(frozen=True)
@@ -78,21 +78,26 @@ def crop_on_white(
     transform = CropTransform(scale, out_size / 2.0 - scale * cu, out_size / 2.0 - scale * cv)
 
     whitened = np.where(mask[..., None], image, np.uint8(255)).astype(np.uint8)
-    if scale < 1.0:
-        # Blur only the region that lands on the canvas (plus a margin) to keep large images cheap.
+    return warp_to_canvas(whitened, transform, out_size, blur_below=1.0), transform
+
+
+def warp_to_canvas(image: np.ndarray, transform: CropTransform, size: int, blur_below: float = 1.0) -> np.ndarray:
+    """``image`` (H, W, 3) uint8 mapped by ``transform`` onto a (size, size, 3) uint8 canvas, white outside it.
+
+    Bilinear resampling; when ``transform.scale < blur_below`` the image is first anti-aliased with a Gaussian of
+    σ = 0.4/scale, only over the part that lands on the canvas (plus a 3σ margin) so large photos stay cheap.
+    ``image`` is not modified."""
+    src = image
+    scale = transform.scale
+    if scale < blur_below:
         margin = int(np.ceil(3 * 0.4 / scale)) + 2
         lo_u, lo_v = transform.invert([0.0, 0.0])
-        hi_u, hi_v = transform.invert([float(out_size), float(out_size)])
+        hi_u, hi_v = transform.invert([float(size), float(size)])
         r0, r1 = max(int(lo_v) - margin, 0), min(int(np.ceil(hi_v)) + margin, image.shape[0])
         c0, c1 = max(int(lo_u) - margin, 0), min(int(np.ceil(hi_u)) + margin, image.shape[1])
-        region = np.ascontiguousarray(whitened[r0:r1, c0:c1])
-        whitened[r0:r1, c0:c1] = cv2.GaussianBlur(region, (0, 0), 0.4 / scale, borderType=cv2.BORDER_REPLICATE)
-    crop = cv2.warpAffine(
-        whitened,
-        transform.cv2_matrix(),
-        (out_size, out_size),
-        flags=cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_CONSTANT,
-        borderValue=(255, 255, 255),
-    )
-    return crop, transform
+        src = image.copy()
+        if r1 > r0 and c1 > c0:
+            region = np.ascontiguousarray(image[r0:r1, c0:c1])
+            src[r0:r1, c0:c1] = cv2.GaussianBlur(region, (0, 0), 0.4 / scale, borderType=cv2.BORDER_REPLICATE)
+    return cv2.warpAffine(src, transform.cv2_matrix(), (size, size), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=(255, 255, 255))
