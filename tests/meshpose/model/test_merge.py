@@ -2,10 +2,11 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from rotation_helpers import deg
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from meshpose.geometry.pose import geodesic_distance, pascal_pose_to_extrinsics, project_points, rot_z
+from meshpose.geometry.pose import pascal_pose_to_extrinsics, project_points, rot_z
 from meshpose.model.merge import (
     AlignmentSearcher,
     SphereNeighbourTable,
@@ -25,10 +26,6 @@ from meshpose.model.merge import (
 
 def unit(x):
     return torch.nn.functional.normalize(x, dim=-1)
-
-
-def deg(R1, R2):
-    return float(np.degrees(geodesic_distance(R1, R2)))
 
 
 @pytest.fixture(scope="module")

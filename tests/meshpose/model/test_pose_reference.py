@@ -2,8 +2,9 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from rotation_helpers import deg, rot
 
-from meshpose.geometry.pose import geodesic_distance, pascal_pose_to_rotmat, rotmat_to_pascal_pose
+from meshpose.geometry.pose import rotmat_to_pascal_pose
 from meshpose.geometry.torch_pose import pascal_pose_to_rotmat_t
 from meshpose.model.camera import VirtualCamera
 from meshpose.model.pose_reference import (
@@ -15,14 +16,6 @@ from meshpose.model.pose_reference import (
     render_feature_maps,
 )
 from meshpose.model.pose_search import synthetic_feature_map
-
-
-def deg(R1, R2):
-    return float(np.degrees(geodesic_distance(R1, R2)))
-
-
-def rot(a, e, t):
-    return pascal_pose_to_rotmat(np.radians(a), np.radians(e), np.radians(t))
 
 
 @pytest.fixture(scope="module")

@@ -2,8 +2,9 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from rotation_helpers import deg, rot
 
-from meshpose.geometry.pose import geodesic_distance, pascal_pose_to_rotmat
+from meshpose.geometry.pose import pascal_pose_to_rotmat
 from meshpose.model.camera import VirtualCamera
 from meshpose.model.pose_search import (
     PoseGrid,
@@ -23,14 +24,6 @@ from meshpose.model.pose_search import (
 )
 
 AZ, EL, TH = np.arange(0.0, 360.0, 10.0), np.arange(-20.0, 61.0, 10.0), np.arange(-20.0, 21.0, 10.0)
-
-
-def deg(R1, R2):
-    return float(np.degrees(geodesic_distance(R1, R2)))
-
-
-def rot(a, e, t):
-    return pascal_pose_to_rotmat(np.radians(a), np.radians(e), np.radians(t))
 
 
 @pytest.fixture(scope="module")
