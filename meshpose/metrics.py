@@ -1,4 +1,5 @@
-"""Pose-estimation metrics (DESIGN §3): geodesic error, Acc30 / Acc10 / median, and frame alignment."""
+"""Pose-estimation metrics: geodesic error, Acc30 / Acc10 / median, frame alignment, and the scoring of a
+protocol's hypotheses into its table rows (``schemas.evaluate``), shared by evaluate and the annotated protocols."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ from scipy.spatial.transform import Rotation
 
 from meshpose.geometry.pose import geodesic_distance
 
-__all__ = ["rotation_errors_deg", "summarize_errors", "alignment_from_one", "oracle_alignment"]
+__all__ = ["rotation_errors_deg", "summarize_errors", "alignment_from_one", "oracle_alignment", "stack_hypotheses",
+           "acc30_over_aligners", "score_protocol"]
 
 
 def rotation_errors_deg(R_pred, R_gt) -> np.ndarray:
@@ -45,3 +47,71 @@ def _project_so3(M: np.ndarray) -> np.ndarray:
     U, _, Vt = np.linalg.svd(M)
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
     return U @ D @ Vt
+
+
+def stack_hypotheses(hyps: list[list]) -> np.ndarray:
+    """Per-image hypothesis lists (objects with a ``rotation``) → (N, k, 3, 3) float64, NaN where an image has
+    fewer than k (a missing hypothesis scores as 180°)."""
+    k = max([len(h) for h in hyps] + [1])
+    R = np.full((len(hyps), k, 3, 3), np.nan)
+    for i, h in enumerate(hyps):
+        for j, hyp in enumerate(h):
+            R[i, j] = np.asarray(hyp.rotation, float)
+    return R
+
+
+def acc30_over_aligners(R_top1, R_gt) -> list[float]:
+    """[mean, min, max] over every choice j of the aligner image of the Acc30 of the others aligned by j
+    (:func:`alignment_from_one`). R_top1, R_gt: (N, 3, 3)."""
+    R_top1, R_gt = np.asarray(R_top1, float), np.asarray(R_gt, float)
+    n = len(R_gt)
+    if n < 2:
+        return [0.0, 0.0, 0.0]
+    per = []
+    for j in range(n):
+        others = np.arange(n) != j
+        if not np.isfinite(R_top1[j]).all():  # a missing top-1 aligns nothing
+            per.append(0.0)
+            continue
+        e = rotation_errors_deg(R_top1[others] @ alignment_from_one(R_top1[j], R_gt[j]), R_gt[others])
+        per.append(float(np.mean(e < 30)))
+    return [float(np.mean(per)), float(np.min(per)), float(np.max(per))]
+
+
+def score_protocol(image_ids: list[str], R_pred, R_gt, protocol: str, category: str, keep=None,
+                   aligner: int | None = None, scores=None):
+    """Score one protocol's (aligned) hypotheses against the ground truth.
+
+    Args:
+        image_ids: the N test images. R_pred: (N, k, 3, 3) hypotheses best first, in the object frame (NaN =
+            missing). R_gt: (N, 3, 3). keep: (N,) bool, the images scored (default all; the zero-annotation
+            aligner is left out). aligner: index of the image that aligned the frame, if any. scores: optional
+            (N, k) hypothesis scores recorded in the rows.
+    Returns:
+        (schemas.evaluate.ProtocolMetrics, [PredictionRow] every hypothesis of every image, (n_kept,) top-1 errors
+        in degrees).
+    """
+    from meshpose.geometry.pose import rotmat_to_pascal_pose
+    from schemas.evaluate import PredictionRow, ProtocolMetrics
+
+    R_pred, R_gt = np.asarray(R_pred, float), np.asarray(R_gt, float)
+    keep = np.ones(len(R_gt), bool) if keep is None else np.asarray(keep, bool)
+    err = rotation_errors_deg(R_pred, R_gt[:, None])  # (N, k)
+    summary = summarize_errors(err[keep, 0])
+    top3 = float(np.mean(np.nanmin(err[keep, :3], axis=1) < 30.0)) if keep.any() else 0.0
+    metrics = ProtocolMetrics(protocol=protocol, category=category, count=summary["count"], acc30=summary["acc30"],
+                              acc10=summary["acc10"], median_deg=summary["median_deg"], acc30_top3=top3)
+    rows = []
+    for i, image_id in enumerate(image_ids):
+        for rank in range(R_pred.shape[1]):
+            Rk = R_pred[i, rank]
+            if not np.isfinite(Rk).all():
+                continue
+            a, e, t = rotmat_to_pascal_pose(Rk)
+            rows.append(PredictionRow(image_id=image_id, protocol=protocol, rank=rank, rotation=Rk.ravel().tolist(),
+                                      azimuth_deg=float(np.degrees(a)), elevation_deg=float(np.degrees(e)),
+                                      theta_deg=float(np.degrees(t)),
+                                      score=0.0 if scores is None else float(scores[i][rank]),
+                                      error_deg=float(err[i, rank]),
+                                      aligner=aligner == i))
+    return metrics, rows, err[keep, 0]

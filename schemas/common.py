@@ -26,7 +26,7 @@ def safe_relative_path(value: str) -> str:
 
 
 Rotation9 = Annotated[list[float], AfterValidator(_check_rotation),
-                      Field(description="row-major 3×3 rotation, object/instance frame → camera (DESIGN §3)")]
+                      Field(description="row-major 3×3 rotation, object/instance frame → camera (PASCAL3D+ rotation)")]
 ObjectId = Annotated[str, Field(min_length=1, pattern=r"^[A-Za-z0-9_\-][A-Za-z0-9_.\-]*$",
                                 description="identifier safe as a file name")]
 RelPath = Annotated[str, AfterValidator(safe_relative_path)]

@@ -1,27 +1,8 @@
-"""Backends of the per-object stages (DESIGN.md §5): segmenters, the Zero-1-to-3 ONNX sampler, upscalers.
+"""Backends of the per-object stages: segmenters (``segment``), the Zero-1-to-3 ONNX sampler (``zero123``,
+``ddim``), upscalers (``superres``), the ONNX session contract (``onnx_session``) and the crop onto the virtual
+canvas (``crop``).
 
 Each stage names its backend in params.yaml; the classical ones (``threshold``, ``grabcut``, ``lanczos``) always
-work, the ONNX ones (``sam_onnx``, ``zero123_onnx``, ``esrgan_onnx``) need user-supplied model files.
+work, the ONNX ones (``sam_onnx``, ``zero123_onnx``, ``esrgan_onnx``) need user-supplied model files
+(docs/CONTRACTS.md). Submodules are imported where used, so a stage's code is only what it runs.
 """
-
-from .crop import CropTransform, crop_on_white
-from .ddim import DDIMConfig, DDIMScheduler
-from .onnx_session import ModelSignatureError, choose_providers, open_onnx_session
-from .segment import SegmentResult, build_segmenter
-from .superres import build_upscaler
-from .zero123 import Zero123OnnxGenerator, pose_vectors
-
-__all__ = [
-    "CropTransform",
-    "crop_on_white",
-    "DDIMConfig",
-    "DDIMScheduler",
-    "ModelSignatureError",
-    "choose_providers",
-    "open_onnx_session",
-    "SegmentResult",
-    "build_segmenter",
-    "build_upscaler",
-    "Zero123OnnxGenerator",
-    "pose_vectors",
-]

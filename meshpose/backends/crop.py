@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["CropTransform", "crop_on_white", "mask_bbox", "warp_to_canvas"]
+__all__ = ["CropTransform", "crop_on_white", "centred_crop", "mask_bbox", "warp_to_canvas"]
 
 
 @dataclass(frozen=True)
@@ -74,11 +74,19 @@ def crop_on_white(
     j0, i0, j1, i1 = mask_bbox(mask)
     width, height = j1 + 1 - j0, i1 + 1 - i0
     scale = float(fit) / float(max(width, height))
-    cu, cv = 0.5 * (j0 + j1 + 1), 0.5 * (i0 + i1 + 1)
-    transform = CropTransform(scale, out_size / 2.0 - scale * cu, out_size / 2.0 - scale * cv)
-
     whitened = np.where(mask[..., None], image, np.uint8(255)).astype(np.uint8)
-    return warp_to_canvas(whitened, transform, out_size, blur_below=1.0), transform
+    return centred_crop(whitened, (0.5 * (j0 + j1 + 1), 0.5 * (i0 + i1 + 1)), scale, out_size, blur_below=1.0)
+
+
+def centred_crop(image: np.ndarray, centre_uv, scale: float, size: int,
+                 blur_below: float = 0.8) -> tuple[np.ndarray, CropTransform]:
+    """The (size, size, 3) uint8 crop of ``image`` (H, W, 3) uint8 in which the original point ``centre_uv``
+    (pixels, u column, v row) is the crop's centre and one original pixel spans ``scale`` crop pixels; white
+    outside the photo. Returns (crop, the original → crop :class:`CropTransform`). Every crop of the pipeline
+    (segment's, evaluate's known-camera test crops, ``pipeline predict``'s box crops) is made here."""
+    cu, cv = (float(c) for c in centre_uv)
+    transform = CropTransform(float(scale), size / 2.0 - scale * cu, size / 2.0 - scale * cv)
+    return warp_to_canvas(image, transform, size, blur_below=blur_below), transform
 
 
 def warp_to_canvas(image: np.ndarray, transform: CropTransform, size: int, blur_below: float = 1.0) -> np.ndarray:
@@ -87,17 +95,20 @@ def warp_to_canvas(image: np.ndarray, transform: CropTransform, size: int, blur_
     Bilinear resampling; when ``transform.scale < blur_below`` the image is first anti-aliased with a Gaussian of
     σ = 0.4/scale, only over the part that lands on the canvas (plus a 3σ margin) so large photos stay cheap.
     ``image`` is not modified."""
-    src = image
     scale = transform.scale
+    matrix = transform.cv2_matrix()
+    src = image
     if scale < blur_below:
         margin = int(np.ceil(3 * 0.4 / scale)) + 2
         lo_u, lo_v = transform.invert([0.0, 0.0])
         hi_u, hi_v = transform.invert([float(size), float(size)])
-        r0, r1 = max(int(lo_v) - margin, 0), min(int(np.ceil(hi_v)) + margin, image.shape[0])
-        c0, c1 = max(int(lo_u) - margin, 0), min(int(np.ceil(hi_u)) + margin, image.shape[1])
-        src = image.copy()
-        if r1 > r0 and c1 > c0:
-            region = np.ascontiguousarray(image[r0:r1, c0:c1])
-            src[r0:r1, c0:c1] = cv2.GaussianBlur(region, (0, 0), 0.4 / scale, borderType=cv2.BORDER_REPLICATE)
-    return cv2.warpAffine(src, transform.cv2_matrix(), (size, size), flags=cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=(255, 255, 255))
+        r0, r1 = max(int(np.floor(lo_v)) - margin, 0), min(int(np.ceil(hi_v)) + margin, image.shape[0])
+        c0, c1 = max(int(np.floor(lo_u)) - margin, 0), min(int(np.ceil(hi_u)) + margin, image.shape[1])
+        if r1 <= r0 or c1 <= c0:  # the canvas sees none of the photo
+            return np.full((size, size, 3), 255, np.uint8)
+        src = cv2.GaussianBlur(np.ascontiguousarray(image[r0:r1, c0:c1]), (0, 0), 0.4 / scale,
+                               borderType=cv2.BORDER_REPLICATE)
+        matrix = matrix.copy()
+        matrix[:, 2] += matrix[:, :2] @ np.array([c0, r0], dtype=np.float64)  # the region's origin moved
+    return cv2.warpAffine(src, matrix, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=(255, 255, 255))

@@ -1,4 +1,4 @@
-"""Open an ONNX Runtime session and check its signature before any work (DESIGN.md §5).
+"""Open an ONNX Runtime session and check its signature before any work (docs/CONTRACTS.md).
 
 ``open_onnx_session`` chooses ``CUDAExecutionProvider`` first when onnxruntime offers it, else the CPU, and
 checks the model's input/output names (and optionally ranks) from the session metadata; a model that does not

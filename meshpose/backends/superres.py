@@ -7,11 +7,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["build_upscaler", "UPSCALERS", "LanczosUpscaler", "EsrganOnnxUpscaler", "tile_windows"]
+__all__ = ["build_upscaler", "UPSCALERS", "LanczosUpscaler", "EsrganOnnxUpscaler", "tile_windows",
+           "UpscalerSettings", "upscaler_from_settings"]
 
 Upscaler = Callable[[np.ndarray], np.ndarray]
 
@@ -183,3 +186,25 @@ def build_upscaler(name: str, scale: int, **options) -> Upscaler:
     except KeyError:
         raise ValueError(f"unknown upscaler {name!r}; choose from {sorted(UPSCALERS)}") from None
     return builder(scale, **options)
+
+
+class UpscalerSettings(BaseModel):
+    """Which upscaler the superres stage runs (its params section inherits these keys); upper_bound reads the
+    same settings from superres's manifest, so its exact views are upscaled exactly like the generated ones."""
+
+    model_config = ConfigDict(extra="forbid")
+    backend: Literal["lanczos", "esrgan_onnx"] = Field("lanczos", description="upscaler")
+    scale: int = Field(2, ge=1, le=8, description="upsampling factor (1 copies the views through)")
+    model_path: str | None = Field(None, description="esrgan_onnx: the .onnx file")
+    tile_size: int = Field(256, ge=32, description="esrgan_onnx: tile side for large or fixed-size inputs")
+
+
+def upscaler_from_settings(settings: UpscalerSettings) -> Upscaler:
+    """The configured upscaler; Lanczos at scale 1 is the identity (no resampling). Raises ValueError when
+    ``esrgan_onnx`` has no model_path."""
+    if settings.backend == "esrgan_onnx":
+        if not settings.model_path:
+            raise ValueError("superres.backend = 'esrgan_onnx' needs superres.model_path (a Real-ESRGAN .onnx file)")
+        return build_upscaler(settings.backend, settings.scale, model_path=settings.model_path,
+                              tile_size=settings.tile_size)
+    return build_upscaler(settings.backend, settings.scale) if settings.scale > 1 else (lambda images: images)

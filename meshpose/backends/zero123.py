@@ -96,7 +96,7 @@ def clip_preprocess(image_m11: np.ndarray, size: int = 224) -> np.ndarray:
 def pose_vectors(deltas_deg: np.ndarray, delta_radius: float = 0.0) -> np.ndarray:
     """(M, 2) [Δaz, Δel] degrees → (M, 4) float32 Zero-1-to-3 pose [Δpolar rad, sin Δaz, cos Δaz, Δr].
 
-    Δpolar = −Δel (DESIGN.md §3): a camera moving up (Δel > 0) lowers the polar angle from the +z axis.
+    Δpolar = −Δel (docs/CONTRACTS.md): a camera moving up (Δel > 0) lowers the polar angle from the +z axis.
     """
     d = np.asarray(deltas_deg, dtype=np.float64).reshape(-1, 2)
     az, el = np.deg2rad(d[:, 0]), np.deg2rad(d[:, 1])
@@ -314,7 +314,7 @@ class Zero123OnnxGenerator:
     def generate(self, crop: np.ndarray, deltas_deg: np.ndarray, seed: int, delta_radius: float = 0.0) -> np.ndarray:
         """Novel views of the object in ``crop`` (256, 256, 3) uint8 RGB, centred on white.
 
-        ``deltas_deg`` (M, 2) [Δaz, Δel] degrees relative to the input camera (DESIGN.md §3); ``seed`` fixes the
+        ``deltas_deg`` (M, 2) [Δaz, Δel] degrees relative to the input camera (docs/CONTRACTS.md); ``seed`` fixes the
         initial noise. Returns (M, 256, 256, 3) uint8 RGB.
         """
         deltas = np.asarray(deltas_deg, dtype=np.float64).reshape(-1, 2)

@@ -1,4 +1,4 @@
-"""Readers of real data sets, in the conventions of DESIGN §3 (no workspace layout knowledge here).
+"""Readers of real data sets, in the project's pose conventions (docs/ARCHITECTURE.md); no workspace layout here.
 
 - :mod:`meshpose.datasets.pascal3d`: PASCAL3D+ ``record`` annotations (.mat), Image_sets lists, object crops.
 - :mod:`meshpose.datasets.kitti`: KITTI object labels and calibration, the virtual camera looking at each car.

@@ -12,7 +12,7 @@ rectified camera-0 coordinates; its local frame has x along the car's length (fo
 width, turned by ``rotation_y`` about the camera's y axis: ``X_cam = R_y(ry)·X_local + location`` with
 ``R_y(φ) = [[cos φ, 0, sin φ], [0, 1, 0], [−sin φ, 0, cos φ]]`` (the devkit's box corners).
 
-The object frame of DESIGN §3 (z up, length along y, front towards −y) maps to the KITTI local frame by
+The project's object frame (z up, length along y, front towards −y) maps to the KITTI local frame by
 ``X_local = M·X_obj``, ``M = [[0, −1, 0], [0, 0, −1], [1, 0, 0]]`` (front −y_obj → +x_local, up +z_obj → −y_local,
 x_obj → +z_local, a proper rotation).
 
@@ -22,7 +22,7 @@ object frame, gives (azimuth, elevation) with ``C = d·(cos e·sin a, −cos e·
 physical heading relative to the viewing ray, ``a = alpha + 3π/2 (mod 2π)`` with KITTI's
 ``alpha = ry − atan2(x, z)``, and the elevation is positive when the camera is above the car (the box centre
 below the optical centre, y > 0 in KITTI). NeMo's CreateKITTI3D flips that sign; we do not.
-Distances are in object units: the car's longest box side is 1 (as the CAD models of DESIGN §3).
+Distances are in object units: the car's longest box side is 1 (as the PASCAL3D+ CAD models).
 
 The crop is rendered exactly for that virtual camera (a homography of the photo, the camera only rotates), so
 the box centre lands at the crop centre and the GT pose holds for a centred camera.
@@ -79,7 +79,7 @@ class KittiPose:
     theta: float  # 0: the virtual camera keeps the car upright
     distance: float  # object units (longest box side = 1)
     distance_m: float
-    rotation: np.ndarray  # (3, 3) object → our virtual camera (DESIGN §3) = pascal_pose_to_rotmat(a, e, 0)
+    rotation: np.ndarray  # (3, 3) object → our virtual camera (PASCAL3D+ convention) = pascal_pose_to_rotmat(a, e, 0)
     look: np.ndarray  # (3, 3) rows: virtual camera axes (x right, y down, z forward) in camera-2 coordinates
     centre_cam2: np.ndarray  # (3,) box centre in camera-2 coordinates, metres
 

@@ -9,7 +9,7 @@ Layout of a PASCAL3D+ root::
     Image_sets/<cls>_imagenet_{train,val}.txt  one <stem> a line
     CAD/<cls>/NN.off
 
-Angles in the .mat files are degrees; the pose convention is the one of ``project_3d.m`` (DESIGN §3), so the
+Angles in the .mat files are degrees; the pose convention is the one of ``project_3d.m``, so the
 rotation is :func:`meshpose.geometry.pose.pascal_pose_to_rotmat`. An object whose ``distance`` is 0 was only
 annotated coarsely: its pose is (azimuth_coarse, elevation_coarse, θ = 0) and it is flagged ``coarse``.
 
@@ -24,10 +24,9 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from meshpose.backends.crop import CropTransform
+from meshpose.backends.crop import CropTransform, warp_to_canvas
 from meshpose.geometry.pose import pascal_pose_to_rotmat
 
 __all__ = ["PascalObject", "PascalRecord", "Pascal3DError", "load_record", "parse_record", "read_image_set",
@@ -152,7 +151,7 @@ def read_image_set(root: str | Path, cls: str, name: str, db: str = "imagenet") 
 
 
 def object_rotation(obj: PascalObject) -> np.ndarray:
-    """(3, 3) float64 world(object)→camera rotation of an object with a pose (DESIGN §3)."""
+    """(3, 3) float64 world(object)→camera rotation of an object with a pose."""
     if not obj.has_pose:
         raise ValueError(f"object {obj.index} has no viewpoint")
     return pascal_pose_to_rotmat(np.radians(obj.azimuth_deg), np.radians(obj.elevation_deg),
@@ -181,25 +180,9 @@ def square_crop_transform(box, centre=None, out_size: int = CROP_SIZE,
 
 
 def crop_square(image: np.ndarray, transform: CropTransform, out_size: int = CROP_SIZE) -> np.ndarray:
-    """Warp (H, W, 3) uint8 RGB by ``transform`` into (out_size, out_size, 3) uint8, white outside the image.
-
-    Downscaling is anti-aliased (Gaussian pre-blur of σ = 0.4/scale on the source region), resampling bilinear."""
-    s = transform.scale
-    src, matrix = image, transform.cv2_matrix()
-    if s < 0.8:
-        # blur only the source region the crop reads (plus the kernel's reach)
-        inv = transform.invert(np.array([[0.0, 0.0], [out_size, out_size]]))
-        pad = int(math.ceil(3 * 0.4 / s)) + 2
-        h, w = image.shape[:2]
-        c0, r0 = max(0, int(math.floor(inv[0, 0])) - pad), max(0, int(math.floor(inv[0, 1])) - pad)
-        c1, r1 = min(w, int(math.ceil(inv[1, 0])) + pad), min(h, int(math.ceil(inv[1, 1])) + pad)
-        if c1 <= c0 or r1 <= r0:
-            return np.full((out_size, out_size, 3), 255, np.uint8)
-        src = cv2.GaussianBlur(np.ascontiguousarray(image[r0:r1, c0:c1]), (0, 0), 0.4 / s)
-        matrix = matrix.copy()
-        matrix[:, 2] += matrix[:, :2] @ np.array([c0, r0], dtype=np.float64)
-    return cv2.warpAffine(src, matrix, (out_size, out_size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                          borderValue=(255, 255, 255))
+    """Warp (H, W, 3) uint8 RGB by ``transform`` into (out_size, out_size, 3) uint8, white outside the image
+    (``meshpose.backends.crop.warp_to_canvas``: anti-aliased when downscaling, bilinear)."""
+    return warp_to_canvas(image, transform, out_size, blur_below=0.8)
 
 
 # ------------------------------------------------------------------------------------------ loadmat helpers

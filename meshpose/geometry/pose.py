@@ -1,4 +1,4 @@
-"""PASCAL3D+ pose conventions (DESIGN.md §3), in numpy.
+"""PASCAL3D+ pose conventions (docs/ARCHITECTURE.md "Conventions"), in numpy.
 
 Object frame: z up, length along y, front towards -y, unit scale.
 A pose is (azimuth a, elevation e, theta θ, distance d), radians here.
@@ -21,6 +21,7 @@ __all__ = [
     "rot_z",
     "pascal_pose_to_rotmat",
     "rotmat_to_pascal_pose",
+    "canonical_pascal_angles",
     "pascal_pose_to_camera_center",
     "pascal_pose_to_extrinsics",
     "project_points",
@@ -83,6 +84,14 @@ def rotmat_to_pascal_pose(R) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     a = np.where(a >= 2 * np.pi, a - 2 * np.pi, a)  # np.mod rounds tiny negatives up to exactly 2π
     t = np.where(t <= -np.pi, t + 2 * np.pi, t)  # arctan2(−0, −1) = −π: keep the range half-open (−π, π]
     return a.astype(R.dtype), e.astype(R.dtype), t.astype(R.dtype)
+
+
+def canonical_pascal_angles(angles) -> np.ndarray:
+    """(..., 3) radians [a, e, θ] → the same rotations' canonical angles (a ∈ [0, 2π), e ∈ [−π/2, π/2],
+    θ ∈ (−π, π]), (..., 3) float64."""
+    angles = np.asarray(angles, np.float64)
+    R = pascal_pose_to_rotmat(angles[..., 0], angles[..., 1], angles[..., 2])
+    return np.stack(rotmat_to_pascal_pose(R), -1)
 
 
 def pascal_pose_to_camera_center(azimuth, elevation, distance) -> np.ndarray:

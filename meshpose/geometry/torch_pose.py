@@ -1,7 +1,9 @@
-"""Differentiable torch twins of meshpose.geometry.pose (same conventions, DESIGN.md §3).
+"""Differentiable torch twins of meshpose.geometry.pose (same conventions, docs/ARCHITECTURE.md "Conventions").
 
 Used where poses are optimised (render-and-compare refinement) or many poses are projected at once.
-Tested against the numpy versions in float32 and float64.
+Tested against the numpy versions in float32 and float64. :func:`project_centred_t` is the one projection of
+the virtual camera (object on the optical axis, principal point at the image centre) that the pose search,
+the NeMo-style reference, the orbit calibration and the visual hull all use.
 """
 
 from __future__ import annotations
@@ -10,7 +12,8 @@ import math
 
 import torch
 
-__all__ = ["rot_x_t", "rot_z_t", "pascal_pose_to_rotmat_t", "project_points_t", "rotmat_geodesic_t"]
+__all__ = ["rot_x_t", "rot_z_t", "pascal_pose_to_rotmat_t", "project_points_t", "project_centred_t",
+           "rotmat_geodesic_t"]
 
 
 def rot_z_t(phi: torch.Tensor) -> torch.Tensor:
@@ -50,6 +53,23 @@ def project_points_t(points: torch.Tensor, R: torch.Tensor, t: torch.Tensor, foc
     u = f * cam[..., 0] / depth + principal[..., None, 0]
     v = -f * cam[..., 1] / depth + principal[..., None, 1]
     return torch.stack([u, v], -1), depth
+
+
+def project_centred_t(points: torch.Tensor, R: torch.Tensor, focal_px: float, distance: float,
+                      image_size: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`project_points_t` for the virtual camera: ``x_cam = R·X + (0, 0, −distance)``, principal point
+    (S/2, S/2).
+
+    Args:
+        points: (N, 3) or (..., N, 3) object-frame points (object units); R: (..., 3, 3) object → camera.
+        focal_px: pixels; distance: object units; image_size: S, pixels.
+    Returns:
+        uv (..., N, 2) pixels (u column, v row); depth (..., N) = −z_cam, object units.
+    """
+    t = torch.zeros(R.shape[:-2] + (3,), dtype=R.dtype, device=R.device)
+    t[..., 2] = -distance
+    principal = torch.full((2,), image_size / 2.0, dtype=R.dtype, device=R.device)
+    return project_points_t(points.to(R.dtype), R, t, focal_px, principal)
 
 
 def rotmat_geodesic_t(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:

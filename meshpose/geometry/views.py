@@ -1,4 +1,4 @@
-"""Zero-1-to-3 relative views and the paper's 84-view grid (DESIGN.md §1 step 2, §3).
+"""Zero-1-to-3 relative views and the paper's 84-view grid (docs/ARCHITECTURE.md "Conventions").
 
 The instance frame of an image is fixed by its input camera: that camera sits at pose (0, 0, 0) of the
 instance frame ("P_y = I"), so a generated view's *nominal* rotation is ``pascal_pose_to_rotmat(Δaz, Δel, 0)``

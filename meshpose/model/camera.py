@@ -3,8 +3,8 @@
 Every training view, merge and test image is interpreted through one pinhole camera: the object (its
 icosphere) sits at the origin of its own frame, the camera at distance ``distance`` looks at it along the
 optical axis, so ``x_cam = R·X + t`` with ``t = (0, 0, −distance)`` for every rotation R (mesh frame → camera,
-DESIGN §3). Projection follows :func:`meshpose.geometry.torch_pose.project_points_t` (u = column, v = row,
-y flipped, pixel (i, j) centred at (j + 0.5, i + 0.5), principal point (S/2, S/2)).
+docs/ARCHITECTURE.md "Conventions"). Projection follows :func:`meshpose.geometry.torch_pose.project_points_t`
+(u = column, v = row, y flipped, pixel (i, j) centred at (j + 0.5, i + 0.5), principal point (S/2, S/2)).
 
 Default scale: ``focal_px`` is chosen so that the default icosphere (radius 0.55, which covers a unit-extent
 object) spans ``DEFAULT_SPHERE_FRACTION = 0.8`` of the image width — the crops of the pipeline fit the object's
@@ -41,7 +41,7 @@ def default_focal_px(image_size: int, distance: float = DEFAULT_DISTANCE, sphere
 
 
 def default_feature_stride(image_size: int) -> int:
-    """DESIGN §7: stride 4 for images ≤ 128 px, else 8."""
+    """NeMo's choice: stride 4 for images ≤ 128 px, else 8."""
     return 4 if image_size <= 128 else 8
 
 

@@ -136,7 +136,7 @@ def build_encoder(name: str, d: int = 128, stride: int = 8, weights: str | Path 
 
     Args:
         name: 'resnet18' | 'resnet50' | 'resnet_tiny'.
-        d: feature dimension (DESIGN §7: 128).
+        d: feature dimension (NeMo: 128).
         stride: output stride, 8 (default) or 4 (for images ≤ 128 px).
         weights: optional path to a torchvision ImageNet state dict for the backbone (see
             :func:`load_backbone_weights`); the decoder and head always start random.

@@ -1,4 +1,4 @@
-"""Contrastive vertex loss and background loss (NeMo / CoKe, paper eq. feat_loss, DESIGN §7).
+"""Contrastive vertex loss and background loss (NeMo / CoKe, paper eq. feat_loss).
 
 For a view with visible vertex k (feature f_k sampled from the image, unit norm) of mesh y:
 
@@ -89,7 +89,7 @@ def background_loss(clutter_features: torch.Tensor, mesh_features: torch.Tensor,
         clutter_features: (B, C, d) float, background features of each view (carry the gradient).
         mesh_features: (B, K, d) float, θ of each view's mesh; detached inside.
         valid: (B, C) bool, which clutter samples exist (images with fewer background cells); None = all.
-        weight: the background-term weight (DESIGN §7: 0.1).
+        weight: the background-term weight (NeMo: 0.1).
     Returns:
         scalar tensor (0 when no clutter sample is valid).
     """

@@ -1,4 +1,4 @@
-"""Joint training of the encoder Φ and Y instance neural meshes (paper §3.2–3.3, DESIGN §1 step 4, §7).
+"""Joint training of the encoder Φ and Y instance neural meshes (paper §3.2–3.3).
 
 :func:`train_neural_meshes` is a pure function: images, their mesh ids and their *nominal* rotations in, a
 trained encoder and bank out. It does no file I/O and never sees a ground-truth pose — whatever rotations it
@@ -50,14 +50,14 @@ from meshpose.model.neural_mesh import (
     vertex_neighbours,
 )
 
-__all__ = ["TrainConfig", "TrainResult", "train_neural_meshes", "extract_features", "resolve_device",
-           "make_camera"]
+__all__ = ["TrainConfig", "TrainResult", "train_neural_meshes", "train_with_progress", "extract_features",
+           "resolve_device", "make_camera", "lr_schedule_lambda", "finetune_category_mesh"]
 
 ProgressFn = Callable[[int, int, int], None]
 
 
 class TrainConfig(BaseModel):
-    """Hyper-parameters of :func:`train_neural_meshes` (defaults: DESIGN §7, NeMo's code, the paper)."""
+    """Hyper-parameters of :func:`train_neural_meshes` (defaults: NeMo's code and the paper)."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -87,7 +87,7 @@ class TrainConfig(BaseModel):
     momentum: float = Field(0.9, ge=0, lt=1, description="Momentum β of the vertex-feature update.")
     neighbour_radius: float = Field(
         0.1, ge=0, description="3-D neighbourhood N_k excluded from the negatives, as a fraction of the icosphere "
-                               "radius (DESIGN §7: 0.1 of the unit sphere).")
+                               "radius (NeMo: 0.1 of the unit sphere).")
     clutter_per_image: int = Field(5, ge=0, description="Background feature cells sampled per image.")
     clutter_bank_size: int = Field(2560, ge=0, description="Size of the FIFO clutter-feature bank.")
     clutter_weight: float = Field(
@@ -112,6 +112,16 @@ class TrainConfig(BaseModel):
 
     def resolved_stride(self) -> int:
         return self.stride if self.stride is not None else default_feature_stride(self.image_size)
+
+    def for_run(self, master_seed: int, master_device: str, **overrides) -> TrainConfig:
+        """These settings as one pipeline run uses them: the master seed folded into ``seed``
+        (master·7919 + seed), ``device`` 'auto' replaced by the run's; a plain TrainConfig (a subclass's extra
+        keys dropped), with ``overrides`` applied."""
+        values = {name: getattr(self, name) for name in TrainConfig.model_fields}
+        values["seed"] = master_seed * 7919 + self.seed
+        if self.device == "auto":
+            values["device"] = master_device
+        return TrainConfig(**(values | overrides))
 
 
 @dataclass
@@ -141,6 +151,16 @@ class TrainResult:
     def features(self) -> torch.Tensor:
         """(Y, K, d) vertex features."""
         return self.bank.features
+
+    def model_settings(self, config: TrainConfig, category: str | None, frame: str):
+        """The ``schemas.model.ModelSettings`` stored with the trained encoder: architecture, camera, mesh."""
+        from schemas.model import ModelSettings
+
+        cam = self.camera
+        return ModelSettings(encoder=config.encoder, d=int(self.encoder.out_dim), stride=int(cam.feature_stride),
+                             image_size=int(cam.image_size), focal_px=float(cam.focal_px),
+                             distance=float(cam.distance), icosphere_radius=config.icosphere_radius,
+                             icosphere_subdivisions=config.icosphere_subdivisions, category=category, frame=frame)
 
 
 def resolve_device(device: str) -> torch.device:
@@ -217,7 +237,7 @@ def train_neural_meshes(
     Args:
         images: (N, H, W, 3) uint8 RGB views (crops on white); resized to ``config.image_size`` if needed.
         mesh_ids: (N,) int64 in [0, Y), the instance mesh of each view.
-        rotations: (N, 3, 3) float32, mesh frame → camera (the nominal view rotations, DESIGN §3).
+        rotations: (N, 3, 3) float32, mesh frame → camera (the views' rotations, PASCAL3D+ convention).
         config: :class:`TrainConfig` (defaults if None).
         num_meshes: Y; default ``bank.num_meshes`` or ``max(mesh_ids) + 1``.
         encoder: continue training this encoder (its ``stride`` and ``out_dim`` win over the config's).
@@ -364,6 +384,29 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
     encoder.eval()
     return TrainResult(encoder=encoder, bank=bank, vertices=bank.vertices.cpu().numpy(),
                        faces=bank.faces.cpu().numpy(), camera=camera, history=history, clutter_bank=clutter_bank)
+
+
+def train_with_progress(images, mesh_ids, rotations, config: TrainConfig, description: str, **kwargs) -> TrainResult:
+    """:func:`train_neural_meshes` with a progress bar named ``description`` (one tick per step)."""
+    from meshpose.progress import progress_bar
+
+    steps_per_epoch = -(-len(images) // config.batch_size)
+    with progress_bar(description, total=max(1, steps_per_epoch * config.epochs)) as advance:
+        return train_neural_meshes(images, mesh_ids, rotations, config,
+                                   progress=lambda epoch, step, total: advance(), **kwargs)
+
+
+def finetune_category_mesh(images, rotations, features, vertices, faces, encoder: MeshPoseEncoder,
+                           config: TrainConfig, description: str) -> tuple[torch.Tensor, MeshPoseEncoder]:
+    """Keep training one category mesh and the encoder on posed views (merge's fine-tune).
+
+    images (N, S, S, 3) uint8; rotations (N, 3, 3) category frame → camera; features (K, d) the mesh's start;
+    vertices (K, 3), faces (F, 3) its icosphere. Returns (features (K, d) float32 CPU, the encoder)."""
+    features = torch.as_tensor(features, dtype=torch.float32)
+    bank = NeuralMeshBank(1, vertices, faces, d=features.shape[-1], features=features[None])
+    result = train_with_progress(images, np.zeros(len(images), np.int64), rotations, config, description,
+                                 encoder=encoder.train(), bank=bank)
+    return result.features[0].detach().cpu().float(), result.encoder
 
 
 @torch.no_grad()

@@ -1,4 +1,4 @@
-"""Pure-torch rasterisation and flat shading of triangle meshes (camera convention: DESIGN.md §3)."""
+"""Pure-torch rasterisation and flat shading of triangle meshes (camera convention: docs/ARCHITECTURE.md)."""
 
 from meshpose.render.rasterizer import Fragments, interpolate, rasterize
 from meshpose.render.shading import RenderOutput, face_normals, object_to_camera, render_mesh

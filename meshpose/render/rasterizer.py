@@ -1,6 +1,6 @@
 """Batched z-buffer triangle rasteriser in pure torch (no GL, no compiled extensions).
 
-Camera convention (DESIGN.md §3, ``meshpose.geometry.pose.project_points``): the camera frame looks along −z,
+Camera convention (docs/ARCHITECTURE.md, ``meshpose.geometry.pose.project_points``): the camera frame looks along −z,
 depth is ``w = −z_cam``, a camera-frame point (x, y, z) lands on pixel coordinates
 ``u = f·x/w + cx`` (column) and ``v = −f·y/w + cy`` (row). Pixel (row i, column j) has its centre at
 (u, v) = (j + 0.5, i + 0.5) and is covered by a triangle when that centre lies inside the projected triangle.

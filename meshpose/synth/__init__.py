@@ -1,4 +1,4 @@
-"""The synthetic world (DESIGN.md §6): procedural shapes, CAD mesh folders, "real" photos, the Zero-1-to-3 emulator."""
+"""The synthetic world: procedural shapes, CAD mesh folders, "real" photos, the Zero-1-to-3 emulator."""
 
 from meshpose.synth.emulator import (
     EmulatedViews,

@@ -1,4 +1,4 @@
-"""Zero-1-to-3 emulator: novel views of a known 3D shape with the real model's kinds of error (DESIGN.md §3, §6).
+"""Zero-1-to-3 emulator: novel views of a known 3D shape with the real model's kinds of error.
 
 Pose: Zero-1-to-3 orbits the camera about the object's *up* axis from the input camera, so a view requested
 at (Δaz, Δel) really is at ``(a₀ + Δaz, e₀ + Δel, θ₀)`` in the object frame (``geometry.views.orbit_pose``),
@@ -41,7 +41,7 @@ TEXTURE_GRID = 8  # the texture-noise field is drawn on a TEXTURE_GRID² grid an
 
 @dataclass(frozen=True)
 class EmulatorNoise:
-    """The emulator's error knobs; all zeros gives exact views (DESIGN.md §8's upper-bound setting).
+    """The emulator's error knobs; all zeros gives exact views (the upper bound's setting).
 
     Attributes:
         sigma_azimuth_deg, sigma_elevation_deg: std of the Gaussian pose noise (degrees).

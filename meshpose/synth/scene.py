@@ -1,4 +1,4 @@
-"""Synthetic "real" photographs: one shape at a PASCAL3D+ pose, on white or on clutter (DESIGN.md §6).
+"""Synthetic "real" photographs: one shape at a PASCAL3D+ pose, on white or on clutter.
 
 The image is unannotated as far as the pipeline is concerned; the caller keeps the pose it passed in its
 hidden ground-truth table. The principal point is jittered by a few % of the image size and the light
@@ -60,7 +60,7 @@ def render_scene(
 
     Args:
         shape: the instance (object frame, unit extent).
-        azimuth, elevation, theta: radians; the camera sits at ``camera.distance`` (DESIGN.md §3).
+        azimuth, elevation, theta: radians; the camera sits at ``camera.distance``.
         camera: intrinsics and distance; the principal point is jittered from ``rng``.
         background: 'white' (255) or 'clutter' (random shapes and noise from ``rng``).
         rng: the only source of randomness (principal offset, light direction, clutter).

@@ -1,4 +1,4 @@
-"""Procedural object shapes in the PASCAL3D+ object frame (DESIGN.md §3, §6).
+"""Procedural object shapes in the PASCAL3D+ object frame.
 
 Object frame: z up, the object's length along y, its front towards −y, unit scale (the longest
 bounding-box extent is 1) and the bounding box centred at the origin (so the bottom is *not* at z = 0).

@@ -1,6 +1,6 @@
 """Tiny PASCAL3D+ and KITTI trees in the real on-disk formats, plus the independent reference formulas.
 
-Used by the dataset tests here and by tests/stages/test_prepare_sources.py (loaded by file path)."""
+Used by the dataset tests here and by tests/stages/test_prepare_datasets.py (loaded by file path)."""
 
 from __future__ import annotations
 

@@ -7,21 +7,16 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from meshpose.geometry.pose import pascal_pose_to_extrinsics, project_points, rot_z
-from meshpose.model.merge import (
+from meshpose.model.alignment import (
     AlignmentSearcher,
-    SphereNeighbourTable,
     alignment_feature_distance,
     alignment_scores,
-    compose_view_rotations,
     flip_about_up,
-    inconsistent_triplets,
-    interpolate_mesh_features,
-    merge_faithful,
-    merge_meshes,
-    merge_robust,
-    relative_rotation_cycle_errors,
     search_alignment,
 )
+from meshpose.model.flip_labels import inconsistent_triplets, relative_rotation_cycle_errors, solve_flip_labels
+from meshpose.model.merge import compose_view_rotations, merge_faithful, merge_meshes, merge_robust
+from meshpose.model.sphere_features import SphereNeighbourTable, interpolate_mesh_features
 
 
 def unit(x):
@@ -227,8 +222,6 @@ def test_merge_meshes_rejects_unknown_strategy(vertices):
 
 
 def test_joint_flip_labelling_exact_and_spectral_agree():
-    from meshpose.model.merge import _solve_flip_labels
-
     rng = np.random.default_rng(0)
     n, dim = 12, 20
     c = rng.normal(size=dim)
@@ -237,5 +230,5 @@ def test_joint_flip_labelling_exact_and_spectral_agree():
     sig = np.where(truth[:, None] == 1, -1.0, 1.0) * (c + 0.3 * rng.normal(size=(n, dim)))
     states = np.stack([sig, -sig], 1)                               # state 1 = flipped signature
     P = np.einsum("iad,jbd->iajb", states, states)
-    np.testing.assert_array_equal(_solve_flip_labels(P), truth)
-    np.testing.assert_array_equal(_solve_flip_labels(P, max_exhaustive=0), truth)
+    np.testing.assert_array_equal(solve_flip_labels(P), truth)
+    np.testing.assert_array_equal(solve_flip_labels(P, max_exhaustive=0), truth)

@@ -4,10 +4,10 @@ import torch
 import trimesh
 from rotation_helpers import deg, rot
 
+from benchmarks.synthetic_maps import synthetic_feature_map
 from meshpose.geometry.pose import rotmat_to_pascal_pose
 from meshpose.geometry.torch_pose import pascal_pose_to_rotmat_t
-from meshpose.model.camera import VirtualCamera
-from meshpose.model.pose_reference import (
+from meshpose.inference.reference import (
     _image_side_loss,
     _surface_samples,
     estimate_pose_reference,
@@ -15,7 +15,7 @@ from meshpose.model.pose_reference import (
     reconstruction_loss,
     render_feature_maps,
 )
-from meshpose.model.pose_search import synthetic_feature_map
+from meshpose.model.camera import VirtualCamera
 
 
 @pytest.fixture(scope="module")

@@ -4,24 +4,21 @@ import torch
 import trimesh
 from rotation_helpers import deg, rot
 
+from benchmarks.dense_search import estimate_pose_dense, refine_poses
+from benchmarks.synthetic_maps import synthetic_feature_map
 from meshpose.geometry.pose import pascal_pose_to_rotmat
-from meshpose.model.camera import VirtualCamera
-from meshpose.model.pose_search import (
-    PoseGrid,
-    _exp_so3,
-    _GatherScorer,
+from meshpose.inference.grid import PoseGrid, project_vertices
+from meshpose.inference.refine import exp_so3, gradient_refine
+from meshpose.inference.scoring import (
+    GatherScorer,
     clutter_similarity_map,
-    estimate_pose,
-    gradient_refine,
     padded_similarity,
-    project_vertices,
-    refine_poses,
     score_poses,
     score_rotations,
-    select_distinct_poses,
     similarity_maps,
-    synthetic_feature_map,
 )
+from meshpose.inference.search import estimate_pose, select_distinct_poses
+from meshpose.model.camera import VirtualCamera
 
 AZ, EL, TH = np.arange(0.0, 360.0, 10.0), np.arange(-20.0, 61.0, 10.0), np.arange(-20.0, 21.0, 10.0)
 
@@ -152,7 +149,7 @@ def test_gather_scoring_equals_grid_sample_scoring(mesh, focal_scale):
     clutter = torch.nn.functional.normalize(torch.randn(3, 32, generator=gen), dim=-1)
     grid = PoseGrid.build(V, cam, np.arange(0.0, 360.0, 40.0), [-20.0, 15.0, 50.0], [-10.0, 20.0])
     flat = padded_similarity(fm, features)
-    assert _GatherScorer(flat, (32, 32), V, cam).always_inside == (focal_scale == 1.0)
+    assert GatherScorer(flat, (32, 32), V, cam).always_inside == (focal_scale == 1.0)
     S = similarity_maps(fm, features)
     bg = clutter_similarity_map(fm, clutter)
     for background in (None, bg):
@@ -171,7 +168,7 @@ def test_gather_score_gradient_matches_finite_differences(mesh, camera):
     V, features = mesh
     fm = synthetic_feature_map(V, features, camera, rot(40, 10, 5), sigma_cells=1.5)
     flat = padded_similarity(fm, features).double()
-    scorer = _GatherScorer(flat, (32, 32), V.double(), camera)
+    scorer = GatherScorer(flat, (32, 32), V.double(), camera)
     R = rot(44, 13, 3)[None]
     _, g = scorer(R, grad=True)
     eps = 1e-5
@@ -179,7 +176,7 @@ def test_gather_score_gradient_matches_finite_differences(mesh, camera):
     for i in range(3):
         w = np.zeros(3)
         w[i] = eps
-        numeric.append(float(scorer(_exp_so3(w) @ R) - scorer(_exp_so3(-w) @ R)) / (2 * eps))
+        numeric.append(float(scorer(exp_so3(w) @ R) - scorer(exp_so3(-w) @ R)) / (2 * eps))
     np.testing.assert_allclose(g[0].numpy(), numeric, rtol=1e-4, atol=1e-6)
 
 
@@ -187,7 +184,7 @@ def test_gradient_refine_climbs_to_the_true_pose_and_merges_starts(mesh, camera)
     V, features = mesh
     R_true = rot(100, 20, -5)
     fm = synthetic_feature_map(V, features, camera, R_true)
-    scorer = _GatherScorer(padded_similarity(fm, features), (32, 32), V, camera)
+    scorer = GatherScorer(padded_similarity(fm, features), (32, 32), V, camera)
     starts = np.stack([rot(106, 26, -1), rot(95, 14, -9), rot(280, 20, 0)])
     R, scores, iterations, kept = gradient_refine(scorer, starts, np.radians(7.5), 40, np.radians(0.2),
                                                   merge_rad=np.radians(10))
@@ -210,7 +207,7 @@ def test_evaluate_grid_uses_a_coarse_subgrid_and_recovers_off_grid_poses(mesh, c
         hyps = estimate_pose(fm, V, features, camera, grid, top_k=3, refine_steps=30)
         assert deg(hyps[0].rotation, R_true) < 2.0
         assert [h.score for h in hyps] == sorted((h.score for h in hyps), reverse=True)
-        dense = estimate_pose(fm, V, features, camera, grid, top_k=1, refine_steps=30, method="dense")
+        dense = estimate_pose_dense(fm, V, features, camera, grid, top_k=1, refine_steps=30)
         assert deg(hyps[0].rotation, dense[0].rotation) < 2.0
 
 

@@ -1,6 +1,6 @@
 """NeMo-style render-and-compare pose estimation, kept as the reference to measure the fast path against.
 
-What NeMo does (DESIGN §7; NeMo ``solve_pose``): render the neural mesh's features with a rasteriser at the
+What NeMo does (NeMo ``solve_pose``): render the neural mesh's features with a rasteriser at the
 feature-map resolution, F_syn(p) = barycentric interpolation of the vertex features of the face seen at pixel p,
 compare with the image's feature map F, and
     * pick the best of 144 initial poses (12 azimuths × 4 elevations × 3 thetas) by the reconstruction loss,
@@ -38,9 +38,11 @@ import numpy as np
 import torch
 import torch.nn.functional as tnf
 
-from meshpose.geometry.pose import pascal_pose_to_rotmat
-from meshpose.geometry.torch_pose import pascal_pose_to_rotmat_t
-from meshpose.model.pose_search import PoseHypothesis, _canonical_angles, camera_params, clutter_similarity_map
+from meshpose.geometry.pose import canonical_pascal_angles, pascal_pose_to_rotmat
+from meshpose.geometry.torch_pose import pascal_pose_to_rotmat_t, project_centred_t
+from meshpose.inference.grid import camera_params
+from meshpose.inference.scoring import clutter_similarity_map
+from meshpose.inference.search import PoseHypothesis
 from meshpose.render import interpolate, rasterize
 
 __all__ = [
@@ -129,11 +131,8 @@ def _image_side_loss(angles, points, theta_q, mask, feature_map, clutter_map, ca
     """Loss of the current rendering as a function of the pose, through where its surface points project."""
     R = pascal_pose_to_rotmat_t(angles[0], angles[1], angles[2])
     size, focal, distance = camera_params(camera)
-    cam = points @ R.T + torch.tensor([0.0, 0.0, -distance], dtype=points.dtype, device=points.device)
-    depth = (-cam[:, 2]).clamp_min(1e-6)
-    u = focal * cam[:, 0] / depth + size / 2.0
-    v = -focal * cam[:, 1] / depth + size / 2.0
-    grid = torch.stack([2.0 * u / size - 1.0, 2.0 * v / size - 1.0], -1)[None, :, None, :]   # (1, N, 1, 2)
+    uv, _ = project_centred_t(points, R, focal, distance, size)
+    grid = (2.0 * uv / size - 1.0)[None, :, None, :]                                         # (1, N, 1, 2)
     sampled = tnf.grid_sample(feature_map[None], grid, mode="bicubic", padding_mode="zeros",
                               align_corners=False)[0, :, :, 0].T                                 # (N, d)
     obj = (sampled * theta_q).sum(-1)
@@ -201,7 +200,7 @@ def estimate_pose_reference(feature_map, vertices, faces, features, camera, step
         R = pascal_pose_to_rotmat_t(angles[0], angles[1], angles[2])
         F_syn, fragments = render_feature_maps(V, faces, theta, R[None], camera, feature_hw)
         loss_value = float(reconstruction_loss(F_syn, fragments.mask, Fm, clutter)[0])
-    a = _canonical_angles(angles.detach().double().cpu().numpy()[None])[0]
+    a = canonical_pascal_angles(angles.detach().double().cpu().numpy())
     rotation = pascal_pose_to_rotmat(a[0], a[1], a[2])
     return [PoseHypothesis(rotation, float(a[0]), float(a[1]), float(a[2]), 1.0 - loss_value)]
 

@@ -1,0 +1,104 @@
+"""A trained category model on disk: its encoder checkpoint and its category neural mesh, typed.
+
+Folder layout (``schemas.model``): ``encoder.pt`` — ``{"state_dict", "settings_json"}`` written atomically and
+loaded with ``torch.load(weights_only=True)`` (no pickled code runs), the settings validated as
+:class:`~schemas.model.ModelSettings`; ``category_mesh.npz`` — vertices (K, 3), faces (F, 3), features (K, d)
+unit rows, clutter (C, d), checked against ``schemas.merge.CATEGORY_MESH_NPZ``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from meshpose.checkpoints import read_checkpoint, write_checkpoint
+from meshpose.model.camera import VirtualCamera
+from schemas.merge import CATEGORY_MESH_NPZ
+from schemas.model import ENCODER_FILE, MESH_FILE, ModelSettings
+from schemas.npz import read_npz, write_npz
+from schemas.parquet import ArtifactError
+
+__all__ = ["CategoryModel", "save_encoder", "load_encoder", "save_category_model", "load_category_model",
+           "camera_of", "is_model_folder"]
+
+
+def camera_of(settings: ModelSettings) -> VirtualCamera:
+    """The virtual camera a model was trained with."""
+    return VirtualCamera(image_size=settings.image_size, focal_px=settings.focal_px, distance=settings.distance,
+                         feature_stride=settings.stride)
+
+
+@dataclass
+class CategoryModel:
+    """A loaded category model.
+
+    Attributes:
+        encoder: the encoder Φ in eval mode (on the device it was loaded to).
+        settings: how it was trained (camera, mesh, category, frame).
+        vertices: (K, 3) float32 icosphere, the model's frame; faces: (F, 3) int64.
+        features: (K, d) float32 unit vertex features; clutter: (C, d) float32 background features (C may be 0).
+        folder: where it was read from (None when built in memory).
+    """
+
+    encoder: torch.nn.Module
+    settings: ModelSettings
+    vertices: np.ndarray
+    faces: np.ndarray
+    features: np.ndarray
+    clutter: np.ndarray
+    folder: Path | None = None
+
+    @property
+    def camera(self) -> VirtualCamera:
+        return camera_of(self.settings)
+
+
+def save_encoder(path: Path, encoder: torch.nn.Module, settings: ModelSettings) -> None:
+    """Write ``encoder``'s state dict and ``settings`` to ``path`` atomically (byte-identical for equal inputs)."""
+    write_checkpoint(path, encoder, settings.model_dump_json())
+
+
+def load_encoder(path: Path, device: str | torch.device = "cpu") -> tuple[torch.nn.Module, ModelSettings]:
+    """→ (encoder in eval mode on ``device``, its settings). Raises ArtifactError naming the file."""
+    from meshpose.model.encoder import build_encoder
+
+    state, settings_json = read_checkpoint(path, "encoder")
+    try:
+        settings = ModelSettings.model_validate_json(settings_json)
+        encoder = build_encoder(settings.encoder, d=settings.d, stride=settings.stride)
+        encoder.load_state_dict(state, strict=True)
+    except Exception as exc:
+        raise ArtifactError(f"{path}: not a valid encoder checkpoint ({exc})") from exc
+    return encoder.to(device).eval(), settings
+
+
+def save_category_model(folder: Path, encoder: torch.nn.Module, settings: ModelSettings, vertices, faces, features,
+                        clutter) -> list[Path]:
+    """Write a model folder (``encoder.pt``, ``category_mesh.npz``); returns the two paths."""
+    folder = Path(folder)
+    save_encoder(folder / ENCODER_FILE, encoder, settings)
+    d = int(np.asarray(features).shape[-1])
+    clutter = np.zeros((0, d), np.float32) if clutter is None else np.asarray(clutter, np.float32)
+    write_npz(folder / MESH_FILE, {"vertices": np.asarray(vertices, np.float32), "faces": np.asarray(faces, np.int64),
+                                   "features": np.asarray(features, np.float32), "clutter": clutter},
+              CATEGORY_MESH_NPZ)
+    return [folder / ENCODER_FILE, folder / MESH_FILE]
+
+
+def is_model_folder(folder: Path) -> bool:
+    return (Path(folder) / ENCODER_FILE).is_file() and (Path(folder) / MESH_FILE).is_file()
+
+
+def load_category_model(folder: Path, device: str | torch.device = "cpu") -> CategoryModel:
+    """Read a model folder; raises ArtifactError naming the file that is missing or wrong."""
+    folder = Path(folder)
+    encoder, settings = load_encoder(folder / ENCODER_FILE, device)
+    mesh = read_npz(folder / MESH_FILE, CATEGORY_MESH_NPZ)
+    if mesh["features"].shape[-1] != settings.d:
+        raise ArtifactError(f"{folder / MESH_FILE}: features have d = {mesh['features'].shape[-1]}, the encoder "
+                            f"outputs d = {settings.d}")
+    return CategoryModel(encoder, settings, mesh["vertices"], mesh["faces"], mesh["features"], mesh["clutter"],
+                         folder)

@@ -1,0 +1,342 @@
+"""The pose estimator: a trained category model, a pose search, and the way from a photo to pose hypotheses.
+
+``PoseEstimator.load(model_dir)`` reads a model folder (``meshpose.inference.model``) and builds the pose grid
+once; ``predict(image)`` then locates and crops the object (``meshpose.inference.locate``: a given box or a
+segmentation, the fit search) and estimates its pose by render-and-compare against the category mesh
+(``search.mode='fast'``: the precomputed grid + gradient refinement of the best distinct poses,
+``meshpose.inference.search``; ``'reference'``: the NeMo-style rasterised search, ``meshpose.inference.reference``).
+evaluate, ``pipeline predict``, the Python API and the benchmarks all go through this class.
+
+Frames. A hypothesis's ``rotation`` maps the model's frame to the camera of the crop (x_cam = R·X + (0, 0,
+−distance)); its angles are the PASCAL3D+ (azimuth, elevation, theta) of that rotation, radians. A
+zero-annotation model's frame is the *learned category frame* (the anchor instance's frame: its input camera
+sits at azimuth 0, elevation 0), not a data set's object frame: the two differ by one fixed rotation A. As in the
+zero-annotation protocol, one annotated image gives it, ``A = R_predᵀ·R_true``
+(:func:`meshpose.metrics.alignment_from_one`); pass it as ``alignment`` and every hypothesis is returned as
+``R·A`` (object frame → camera), with its angles recomputed.
+
+Overlay. :meth:`PoseEstimator.overlay` draws a hypothesis on the *original* image: the frame's axes (x red,
+y green, z blue) and the box of the category's mean half-extents (:data:`CATEGORY_HALF_EXTENTS`, the mean of the
+procedural shapes of the synthetic world, unit length along y; other categories fall back to the car's). The
+crop is a scale + shift, so the crop's camera seen in original pixels is the same pinhole with focal
+``f / scale`` and principal point at the crop centre (:meth:`CropInfo.project`); no image is warped back.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from meshpose.geometry.pose import rotmat_to_pascal_pose
+from meshpose.inference.grid import PoseGrid
+from meshpose.inference.locate import (
+    CROP_FIT,
+    FIT_SEARCH,
+    Box,
+    CropInfo,
+    as_rgb,
+    check_rotation,
+    crop_object,
+    locate_object,
+)
+from meshpose.inference.model import CategoryModel, is_model_folder, load_category_model
+from meshpose.inference.search import PoseHypothesis
+from schemas.parquet import ArtifactError
+
+__all__ = ["SearchSettings", "PoseEstimator", "Prediction", "PoseHypothesis", "CATEGORY_HALF_EXTENTS",
+           "DEFAULT_HALF_EXTENT", "resolve_model_dir", "aligned", "degree_axis", "check_degree_grid"]
+
+DEFAULT_HALF_EXTENT = (0.25, 0.5, 0.2)
+# Mean half-extents (x width, y length, z height) of meshpose.synth.shapes' procedural instances (unit length).
+CATEGORY_HALF_EXTENTS: dict[str, tuple[float, float, float]] = {
+    "car": (0.22, 0.5, 0.21),
+    "bus": (0.13, 0.5, 0.18),
+    "aeroplane": (0.41, 0.5, 0.13),
+}
+
+
+def check_degree_grid(v: tuple[float, float, float], limit: float | None = None) -> tuple[float, float, float]:
+    """A (low, high, step) degree grid: step > 0, low ≤ high, and |values| ≤ limit when given."""
+    low, high, step = v
+    if step <= 0:
+        raise ValueError(f"(low, high, step) = {tuple(v)}: step must be > 0")
+    if low > high:
+        raise ValueError(f"(low, high, step) = {tuple(v)}: low must be ≤ high")
+    if limit is not None and max(abs(low), abs(high)) > limit:
+        raise ValueError(f"(low, high, step) = {tuple(v)}: values must lie within ±{limit}°")
+    return v
+
+
+def degree_axis(spec: tuple[float, float, float]) -> np.ndarray:
+    """(low, high, step) degrees → the values low, low + step, …, ≤ high (float64)."""
+    low, high, step = spec
+    return np.arange(low, high + step / 2, step)
+
+
+class SearchSettings(BaseModel):
+    """How poses are searched (the ``evaluate`` params section inherits these keys and their descriptions)."""
+
+    model_config = ConfigDict(extra="forbid")
+    mode: Literal["fast", "reference"] = Field("fast", description="'fast': precomputed pose grid + refinement; "
+                                                                   "'reference': NeMo-style rasterised search")
+    azimuth_step_deg: float = Field(7.5, gt=0, le=90, description="fast mode: grid azimuth step")
+    elevation_deg: tuple[float, float, float] = Field((-60.0, 75.0, 7.5), description="fast mode: (low, high, "
+                                                                                      "step) of grid elevations")
+    theta_deg: tuple[float, float, float] = Field((-45.0, 45.0, 7.5), description="fast mode: (low, high, step) "
+                                                                                  "of grid in-plane rotations")
+    top_k: int = Field(3, ge=1, description="hypotheses kept per image")
+    refine_steps: int = Field(30, ge=0, description="gradient steps refining each of the top-k")
+    background_weight: float = Field(
+        0.0, ge=0, description="fast mode: weight of NeMo's clutter score (best match among the clutter features "
+                               "kept in training) subtracted from each vertex's similarity; 0 = off")
+    reference_steps: int = Field(300, ge=0, description="reference mode: Adam steps after the best of NeMo's 144 "
+                                                        "initial poses (NeMo: 300)")
+
+    @field_validator("elevation_deg")
+    @classmethod
+    def _elevation_grid(cls, v):
+        return check_degree_grid(v, limit=90.0)
+
+    @field_validator("theta_deg")
+    @classmethod
+    def _theta_grid(cls, v):
+        return check_degree_grid(v, limit=180.0)
+
+    def grid_axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The fast mode's (azimuth, elevation, theta) axes in degrees."""
+        return (np.arange(0.0, 360.0, self.azimuth_step_deg), degree_axis(self.elevation_deg),
+                degree_axis(self.theta_deg))
+
+    @classmethod
+    def from_section(cls, section: dict | None) -> SearchSettings:
+        """The search keys of a params section (e.g. ``evaluate``), other keys ignored."""
+        return cls.model_validate({k: v for k, v in (section or {}).items() if k in cls.model_fields})
+
+
+@dataclass
+class Prediction:
+    """The result of :meth:`PoseEstimator.estimate`: hypotheses (best first), the crop, and the RGB image used."""
+
+    hypotheses: list[PoseHypothesis]
+    crop: CropInfo
+    image: np.ndarray
+
+
+def resolve_model_dir(model_dir: str | Path) -> Path:
+    """A model folder: ``model_dir`` itself, or ``model_dir/artifacts/merge`` when given a workspace root."""
+    path = Path(model_dir).expanduser()
+    if not is_model_folder(path) and is_model_folder(path / "artifacts" / "merge"):
+        path = path / "artifacts" / "merge"
+    if not path.is_dir():
+        raise ArtifactError(f"{path}: model folder not found (expected a trained workspace's artifacts/merge)")
+    return path
+
+
+def _category_of(model: CategoryModel) -> str | None:
+    """The model's category: its settings, or the manifest beside a folder written before they recorded it."""
+    if model.settings.category or model.folder is None:
+        return model.settings.category
+    try:
+        manifest = json.loads((model.folder / "manifest.json").read_text())
+        return str(manifest["config"]["base"]["category"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def aligned(h: PoseHypothesis, A: np.ndarray) -> PoseHypothesis:
+    """The hypothesis in the object frame: rotation R·A, angles recomputed (radians)."""
+    R = np.asarray(h.rotation, float) @ A
+    a, e, t = rotmat_to_pascal_pose(R)
+    return replace(h, rotation=R, azimuth=float(a), elevation=float(e), theta=float(t))
+
+
+class PoseEstimator:
+    """Category-level pose of new images with a trained model.
+
+    Use :meth:`load`; then :meth:`predict` (hypotheses), :meth:`estimate` (hypotheses + crop),
+    :meth:`estimate_crops` (crops already in the virtual camera) and :meth:`overlay` (a picture)."""
+
+    def __init__(self, model: CategoryModel, search: SearchSettings | None = None, grid: PoseGrid | None = None,
+                 alignment=None, extent: tuple[float, float, float] | None = None,
+                 crop_fit: float | tuple[float, ...] | list[float] | None = None):
+        self.model = model
+        self.search = search or SearchSettings()
+        self.camera = model.camera
+        self.grid = grid
+        if self.search.mode == "fast":
+            device = next(model.encoder.parameters()).device
+            if self.grid is None:
+                self.grid = PoseGrid.build(model.vertices, self.camera, *self.search.grid_axes(), device=device)
+            if (self.grid.image_size, round(self.grid.focal_px, 6), self.grid.distance) != \
+                    (self.camera.image_size, round(self.camera.focal_px, 6), self.camera.distance):
+                raise ValueError("the PoseGrid was built for another camera than this model's")
+        self.features = torch.as_tensor(np.asarray(model.features, np.float32))
+        self.clutter = torch.as_tensor(np.asarray(model.clutter, np.float32))
+        self.alignment = None if alignment is None else check_rotation(alignment)
+        self.category = _category_of(model)
+        self.extent = tuple(float(e) for e in (extent or CATEGORY_HALF_EXTENTS.get(self.category or "",
+                                                                                    DEFAULT_HALF_EXTENT)))
+        if crop_fit is None:
+            crop_fit = FIT_SEARCH if self.search.mode == "fast" else CROP_FIT
+        fits = tuple(float(f) for f in (crop_fit if isinstance(crop_fit, (tuple, list)) else (crop_fit,)))
+        if not fits or not all(0.05 <= f <= 1.5 for f in fits):
+            raise ValueError(f"crop_fit must be one or more values in [0.05, 1.5], got {crop_fit}")
+        self.crop_fits = fits
+
+    @property
+    def mode(self) -> str:
+        return self.search.mode
+
+    @property
+    def model_dir(self) -> Path | None:
+        return self.model.folder
+
+    @classmethod
+    def load(cls, model_dir: str | Path, search: SearchSettings | None = None, *,
+             mode: Literal["fast", "reference"] | None = None, grid=None, refine_steps: int | None = None,
+             alignment=None, device: str = "cpu", extent: tuple[float, float, float] | None = None,
+             crop_fit: float | tuple[float, ...] | list[float] | None = None) -> PoseEstimator:
+        """Read a trained model and build the pose grid once.
+
+        Args:
+            model_dir: a model folder (``artifacts/merge``, ``artifacts/upper_bound``, …: encoder.pt,
+                category_mesh.npz), or a workspace root holding ``artifacts/merge``.
+            search: how poses are searched (default :class:`SearchSettings`: evaluate's defaults); ``mode`` and
+                ``refine_steps`` override its fields.
+            grid: fast mode's poses instead of the search settings' axes: a (azimuth_deg, elevation_deg,
+                theta_deg) triple of 1-D degree sequences, or a prebuilt :class:`PoseGrid` for this model's camera.
+            alignment: optional 3×3 rotation A (learned frame ← object frame, ``R_object = R·A``).
+            device: 'cpu', 'cuda', 'auto'.
+            extent: half-extents of the overlay box; default from the model's category.
+            crop_fit: the box's long side as a fraction of the virtual image: one value, or several to try
+                (the crop whose best hypothesis scores highest wins); None → ``FIT_SEARCH`` in fast mode,
+                ``CROP_FIT`` in reference mode.
+        """
+        from meshpose.model.trainer import resolve_device
+
+        search = search or SearchSettings()
+        overrides = {k: v for k, v in (("mode", mode), ("refine_steps", refine_steps)) if v is not None}
+        if overrides:
+            search = SearchSettings.model_validate(search.model_dump() | overrides)
+        dev = resolve_device(device)
+        model = load_category_model(resolve_model_dir(model_dir), device=dev)
+        pose_grid = None
+        if search.mode == "fast" and grid is not None:
+            if isinstance(grid, PoseGrid):
+                pose_grid = grid
+            else:
+                if len(grid) != 3:
+                    raise ValueError("grid must be a PoseGrid or (azimuth_deg, elevation_deg, theta_deg)")
+                pose_grid = PoseGrid.build(model.vertices, model.camera, *grid, device=dev)
+        return cls(model, search, pose_grid, alignment=alignment, extent=extent, crop_fit=crop_fit)
+
+    # -------------------------------------------------------------------------------------------- predict
+    def predict(self, image, box: Box | None = None, top_k: int = 3, alignment=None) -> list[PoseHypothesis]:
+        """Top-k pose hypotheses of the object in ``image``, best (highest score) first.
+
+        Args:
+            image: (H, W, 3) uint8 RGB array (or gray / RGBA) or an image file path.
+            box: optional (x0, y0, x1, y1) object box in the image's pixels; located by segmentation otherwise.
+            top_k: at most this many distinct hypotheses (fewer when refined grid modes converge onto the same
+                pose; reference mode returns one).
+            alignment: 3×3 rotation overriding the one given at construction (``R_object = R·A``).
+        Returns:
+            list of :class:`PoseHypothesis` (rotation (3, 3) float64 frame → camera; azimuth, elevation, theta
+            radians; score, higher is better).
+        """
+        return self.estimate(image, box, top_k, alignment).hypotheses
+
+    def estimate(self, image, box: Box | None = None, top_k: int = 3, alignment=None) -> Prediction:
+        """As :meth:`predict`, also returning the crop (for :meth:`overlay`) and the RGB image used.
+
+        A path's image may have been downscaled on reading (sides over 4096 px): ``box`` is given in the file's
+        pixels and scaled accordingly; the returned crop and image are in the downscaled pixels."""
+        if top_k < 1:
+            raise ValueError(f"top_k must be ≥ 1, got {top_k}")
+        rgb, downscale = as_rgb(image)
+        if box is not None and downscale != 1.0:
+            box = tuple(float(b) * downscale for b in box)
+        box_px, located_by, mask = locate_object(rgb, box)
+        candidates = [crop_object(rgb, box_px, self.camera, fit) for fit in self.crop_fits]
+        per_fit = self.estimate_crops(np.stack([crop for crop, _ in candidates]), top_k)
+        best = max(range(len(per_fit)), key=lambda i: per_fit[i][0].score if per_fit[i] else -np.inf)
+        info = CropInfo(box_px, located_by, candidates[best][1], self.camera, rgb.shape[:2], mask,
+                        fit=self.crop_fits[best])
+        hyps = per_fit[best]
+        A = self.alignment if alignment is None else check_rotation(alignment)
+        if A is not None:
+            hyps = [aligned(h, A) for h in hyps]
+        return Prediction(hyps, info, rgb)
+
+    def estimate_crops(self, crops: np.ndarray, top_k: int | None = None) -> list[list[PoseHypothesis]]:
+        """Hypotheses (the model's frame, best first) for (N, S, S, 3) uint8 crops already in the virtual camera;
+        ``top_k`` defaults to the search settings'."""
+        from meshpose.model.trainer import extract_features
+
+        top_k = self.search.top_k if top_k is None else int(top_k)
+        crops = np.asarray(crops)
+        S = self.camera.image_size
+        if crops.ndim != 4 or crops.shape[1:] != (S, S, 3):
+            raise ValueError(f"crops must be (N, {S}, {S}, 3) uint8, got {crops.shape}")
+        return self.estimate_maps(extract_features(self.model.encoder, crops, batch_size=16), top_k)
+
+    def estimate_maps(self, maps: torch.Tensor, top_k: int | None = None) -> list[list[PoseHypothesis]]:
+        """Hypotheses (best first) for (N, d, h, w) feature maps the encoder already computed."""
+        top_k = self.search.top_k if top_k is None else int(top_k)
+        return [sorted(self._search(fmap, top_k), key=lambda h: -h.score) for fmap in maps]
+
+    def _search(self, fmap: torch.Tensor, top_k: int) -> list[PoseHypothesis]:
+        features = self.features.to(fmap.device)
+        if self.search.mode == "fast":
+            from meshpose.inference.search import estimate_pose
+
+            clutter = None
+            if self.search.background_weight > 0 and len(self.clutter):
+                clutter = self.clutter.to(fmap.device)
+            return estimate_pose(fmap, self.model.vertices, features, self.camera, self.grid, top_k=top_k,
+                                 refine_steps=self.search.refine_steps, clutter_features=clutter,
+                                 background_weight=self.search.background_weight)
+        from meshpose.inference.reference import estimate_pose_reference
+
+        return estimate_pose_reference(fmap, self.model.vertices, self.model.faces, features, self.camera,
+                                       steps=self.search.reference_steps)[:top_k]
+
+    # -------------------------------------------------------------------------------------------- overlay
+    def overlay(self, image, hypothesis: PoseHypothesis, crop_info: CropInfo | None = None, label: str | None = None
+                ) -> np.ndarray:
+        """(H, W, 3) uint8 RGB copy of ``image`` with ``hypothesis`` drawn in the original image's pixels: the
+        frame's axes (x red, y green, z blue) and the box of half-extents ``self.extent``.
+
+        ``crop_info``: from :meth:`estimate` (``Prediction.crop``); None → estimated again (the crop depends on
+        the fit the estimate chooses).
+        ``label``: text written at the top left (default: score and angles in degrees; '' for none)."""
+        from meshpose.viz import draw_pose_axes
+
+        rgb, _ = as_rgb(image)
+        if crop_info is None:
+            crop_info = self.estimate(rgb, top_k=1).crop
+        if tuple(rgb.shape[:2]) != tuple(crop_info.image_shape):
+            raise ValueError(f"image is {rgb.shape[:2]} but the crop was made on {crop_info.image_shape}")
+        H, W = rgb.shape[:2]
+        thickness = max(2, round(max(H, W) / 300))
+        out = draw_pose_axes(rgb, np.asarray(hypothesis.rotation, float), crop_info.camera.distance,
+                             crop_info.focal_px, crop_info.principal, extent=self.extent, thickness=thickness)
+        if label is None:
+            label = (f"az {np.degrees(hypothesis.azimuth):.0f} el {np.degrees(hypothesis.elevation):.0f} "
+                     f"th {np.degrees(hypothesis.theta):.0f} score {hypothesis.score:.2f}")
+        if label:
+            (w1, h1), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 1.0, 1)
+            scale = max(0.25, min(max(H, W) / 900, (W - 6) / w1))
+            org = (3, int(round(h1 * scale)) + 4)
+            cv2.putText(out, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255),
+                        max(2, round(3 * scale)), cv2.LINE_AA)
+            cv2.putText(out, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), max(1, round(scale)),
+                        cv2.LINE_AA)
+        return out

@@ -1,0 +1,105 @@
+"""The robust visual hull of a view set at known poses: carve a voxel grid with the silhouettes, measure how well
+it explains them, and read the object's size off it.
+
+Rotations are object (or instance) frame → camera of the virtual camera (``x_cam = R·X + (0, 0, −D)``, principal
+point (S/2, S/2), ``meshpose.geometry.torch_pose.project_centred_t``). A voxel survives when it projects inside
+at least ``keep_fraction`` of the silhouettes ("robust": a few wrong views do not carve the object away). Used by
+the orbit calibration (``meshpose.model.orbit_calibration``) and by the few-shot protocol's scale of annotated
+view sets (:func:`known_pose_scale`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from meshpose.geometry.torch_pose import project_centred_t
+
+__all__ = ["VisualHull", "hull_extent", "known_pose_scale"]
+
+
+class VisualHull:
+    """Voxel carving and reprojection for one view set at a fixed virtual camera.
+
+    masks: (M, S', S') bool silhouettes (resampled to ``image_size`` when S' differs); the voxel grid spans
+    ``[−extent, extent]³`` object units with ``grid`` voxels per side; ``low_res`` is the side of the
+    silhouettes compared in :meth:`consistency`.
+    """
+
+    def __init__(self, masks: np.ndarray, image_size: int, focal_px: float, distance: float, grid: int = 28,
+                 extent: float = 0.9, low_res: int = 32):
+        self.S, self.f, self.d = int(image_size), float(focal_px), float(distance)
+        m = torch.as_tensor(np.asarray(masks, bool))
+        if m.shape[-1] != self.S:
+            m = F.interpolate(m[:, None].float(), size=(self.S, self.S), mode="nearest")[:, 0] > 0.5
+        self.masks = m  # (M, S, S) bool
+        self.low_res = int(low_res)
+        self.low = F.adaptive_avg_pool2d(m[:, None].float(), self.low_res)[:, 0] > 0.5  # (M, L, L)
+        axis = torch.linspace(-extent, extent, grid, dtype=torch.float64)
+        self.voxels = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+
+    def _project(self, R: torch.Tensor, scale: float) -> torch.Tensor:
+        """(M, N, 2) pixel coordinates (centres at +0.5) of the voxels, the focal length × ``scale``."""
+        return project_centred_t(self.voxels, R, self.f * scale, self.d, self.S)[0]
+
+    def hull(self, R: torch.Tensor, scale: float, keep_fraction: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """(voxels kept (N,) bool, their projections (M, N, 2)) of the robust visual hull."""
+        uv = self._project(R, scale)
+        cols, rows = torch.floor(uv[..., 0]).long(), torch.floor(uv[..., 1]).long()
+        inside_img = (cols >= 0) & (cols < self.S) & (rows >= 0) & (rows < self.S)
+        M = len(R)
+        idx = torch.arange(M)[:, None].expand_as(cols)
+        inside = torch.zeros_like(inside_img)
+        inside[inside_img] = self.masks[idx[inside_img], rows[inside_img], cols[inside_img]]
+        return inside.float().mean(0) >= keep_fraction, uv
+
+    def consistency(self, R: torch.Tensor, scale: float, keep_fraction: float) -> float:
+        """Mean IoU of each view's silhouette with the reprojected robust hull (low resolution)."""
+        hull, uv = self.hull(R, scale, keep_fraction)
+        M = len(R)
+        if not hull.any():
+            return 0.0
+        cell = self.S / self.low_res
+        lc, lr = torch.floor(uv[:, hull, 0] / cell).long(), torch.floor(uv[:, hull, 1] / cell).long()
+        ok = (lc >= 0) & (lc < self.low_res) & (lr >= 0) & (lr < self.low_res)
+        occupancy = torch.zeros(M, self.low_res * self.low_res, dtype=torch.bool)
+        flat = (lr * self.low_res + lc).clamp(0, self.low_res ** 2 - 1)
+        hidx = torch.arange(M)[:, None].expand_as(flat)
+        occupancy[hidx[ok], flat[ok]] = True
+        occupancy = occupancy.view(M, self.low_res, self.low_res)
+        inter = (occupancy & self.low).sum((1, 2)).float()
+        union = (occupancy | self.low).sum((1, 2)).float().clamp(min=1)
+        return float((inter / union).mean())
+
+
+def hull_extent(hull: VisualHull, rotations: torch.Tensor, keep_fraction: float) -> float:
+    """Longest side of the robust hull's bounding box (object units at the virtual camera), one voxel added;
+    1.0 when nothing survives."""
+    kept, _ = hull.hull(rotations, 1.0, keep_fraction)
+    if not kept.any():
+        return 1.0
+    pts = hull.voxels[kept]
+    voxel = float(hull.voxels[1, 2] - hull.voxels[0, 2])
+    return float((pts.max(0).values - pts.min(0).values).max()) + voxel
+
+
+def known_pose_scale(masks: np.ndarray, rotations, image_size: int, focal_px: float, distance: float,
+                     grid: int = 28, keep_fraction: float = 0.9, object_extent: float = 1.0) -> float:
+    """Apparent size s of a view set relative to the virtual camera, from its silhouettes at known poses.
+
+    The hull's longest side over the category's unit extent (views are s times larger than the camera
+    predicts), in two passes: a ±0.9 box, then a box fitted to the first hull. Fewer than 3 views cannot bound
+    the depth: returns 1.
+
+    Args:
+        masks: (M, S', S') bool silhouettes; rotations: (M, 3, 3) object frame → camera.
+        image_size, focal_px, distance: the virtual camera.
+    """
+    if len(masks) < 3:
+        return 1.0
+    R = torch.as_tensor(np.asarray(rotations, np.float64))
+    coarse = VisualHull(masks, image_size, focal_px, distance, grid=grid, extent=0.9)
+    scale = hull_extent(coarse, R, keep_fraction) / object_extent
+    fine = VisualHull(masks, image_size, focal_px, distance, grid=grid, extent=min(0.9, 0.65 * max(scale, 0.3)))
+    return hull_extent(fine, R, keep_fraction) / object_extent

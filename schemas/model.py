@@ -1,0 +1,33 @@
+"""A trained category model's folder: ``encoder.pt`` (weights + :class:`ModelSettings`) and
+``category_mesh.npz`` (schemas.merge.CATEGORY_MESH_NPZ). merge, upper_bound and few_shot write this layout;
+evaluate, ``pipeline predict`` and the benchmarks read it through ``meshpose.inference.model``."""
+
+from __future__ import annotations
+
+from typing import ClassVar, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+ENCODER_FILE = "encoder.pt"
+MESH_FILE = "category_mesh.npz"
+
+
+class ModelSettings(BaseModel):
+    """What rebuilds the encoder and the virtual camera it was trained with (stored inside encoder.pt as JSON)."""
+
+    model_config = ConfigDict(extra="forbid")
+    SCHEMA_VERSION: ClassVar[int] = 1
+    encoder: Literal["resnet18", "resnet50", "resnet_tiny"] = Field(description="backbone name")
+    d: int = Field(ge=1, description="feature dimension")
+    stride: int = Field(ge=1, description="pixels per feature-map cell")
+    image_size: int = Field(ge=8, description="virtual camera image side S, pixels")
+    focal_px: float = Field(gt=0, description="virtual camera focal length, pixels")
+    distance: float = Field(gt=0, description="virtual camera distance, object units")
+    icosphere_radius: float = Field(gt=0, description="neural mesh sphere radius, object units")
+    icosphere_subdivisions: int = Field(ge=0, description="icosphere subdivisions of the mesh")
+    category: str | None = Field(default=None, description="object category the model was trained on")
+    frame: Literal["instance", "learned", "object"] = Field(
+        default="learned", description="the frame its mesh lives in: 'instance' (train: one frame per instance), "
+                                       "'learned' (merge: the anchor instance's frame, aligned to an object frame "
+                                       "by one annotated image) or 'object' (the data set's frame: upper bound, "
+                                       "few-shot)")

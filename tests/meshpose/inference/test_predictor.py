@@ -1,0 +1,224 @@
+"""meshpose.inference.predictor: PoseEstimator on a smoke-trained model (trained once per session), the object
+locator, the crop and its inversion (the overlay's projection), alignment and bad inputs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from meshpose.geometry.pose import geodesic_distance, pascal_pose_to_rotmat, project_points
+from meshpose.imageio import ImageReadError
+from meshpose.inference.grid import PoseGrid
+from meshpose.inference.locate import CropInfo, ObjectNotFoundError, crop_object, is_white_background, locate_object
+from meshpose.inference.predictor import PoseEstimator
+from meshpose.model.camera import VirtualCamera
+from schemas.parquet import ArtifactError, read_rows
+from schemas.prepare import ImageRow
+
+# A coarse grid keeps the tests fast (the default is evaluate's 11,856 poses).
+COARSE = (np.arange(0.0, 360.0, 30.0), np.array([-30.0, 0.0, 30.0, 60.0]), np.array([-30.0, 0.0, 30.0]))
+
+
+@pytest.fixture(scope="session")
+def workspace(smoke_model_workspace) -> Path:
+    return smoke_model_workspace
+
+
+@pytest.fixture(scope="session")
+def estimator(workspace) -> PoseEstimator:
+    return PoseEstimator.load(workspace / "artifacts" / "merge", grid=COARSE, refine_steps=5)
+
+
+@pytest.fixture(scope="session")
+def test_rows(workspace) -> list[ImageRow]:
+    rows = read_rows(workspace / "artifacts" / "prepare" / "images.parquet", ImageRow)
+    return [r for r in rows if r.split == "test"][:3]
+
+
+def _is_rotation(R) -> bool:
+    R = np.asarray(R, float)
+    return R.shape == (3, 3) and np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.isclose(np.linalg.det(R), 1.0)
+
+
+# --------------------------------------------------------------------------------------------- prediction
+def test_predict_returns_top_k_sorted_valid_rotations(estimator, workspace, test_rows):
+    for row in test_rows:
+        hyps = estimator.predict(workspace / row.path, top_k=3)
+        assert 1 <= len(hyps) <= 3  # at most top_k: refined starts that converge onto a better one are dropped
+        scores = [h.score for h in hyps]
+        assert scores == sorted(scores, reverse=True) and np.isfinite(scores).all()
+        for h in hyps:
+            assert _is_rotation(h.rotation)
+            np.testing.assert_allclose(pascal_pose_to_rotmat(h.azimuth, h.elevation, h.theta), h.rotation, atol=1e-6)
+        # distinct hypotheses (NMS: at least half the 20° radius apart after refinement)
+        for i in range(len(hyps)):
+            for j in range(i + 1, len(hyps)):
+                assert np.degrees(geodesic_distance(hyps[i].rotation, hyps[j].rotation)) >= 10.0 - 1e-6
+
+
+def test_white_background_is_located_by_threshold_at_the_true_box(estimator, workspace, test_rows):
+    row = test_rows[0]
+    pred = estimator.estimate(workspace / row.path, top_k=2)
+    assert pred.crop.located_by == "threshold"
+    assert pred.crop.box == pytest.approx(tuple(row.box))  # prepare's box is the object's tight box
+    assert pred.crop.mask is not None and pred.crop.mask.shape == pred.image.shape[:2]
+
+
+def test_array_input_and_given_box_match_the_path_input(estimator, workspace, test_rows):
+    row = test_rows[1]
+    by_path = estimator.predict(workspace / row.path, top_k=2)
+    image = cv2.cvtColor(cv2.imread(str(workspace / row.path)), cv2.COLOR_BGR2RGB)
+    by_array = estimator.predict(image, top_k=2)
+    pred_box = estimator.estimate(image, box=tuple(row.box), top_k=2)
+    assert pred_box.crop.located_by == "box" and pred_box.crop.mask is None
+    for a, b, c in zip(by_path, by_array, pred_box.hypotheses, strict=True):
+        np.testing.assert_allclose(a.rotation, b.rotation, atol=1e-6)
+        np.testing.assert_allclose(a.rotation, c.rotation, atol=1e-6)
+
+
+def test_alignment_maps_hypotheses_to_the_object_frame(workspace, estimator, test_rows):
+    from scipy.spatial.transform import Rotation
+
+    A = Rotation.from_euler("zyx", [40, -15, 70], degrees=True).as_matrix()
+    path = workspace / test_rows[0].path
+    plain = estimator.predict(path, top_k=2)
+    moved = estimator.predict(path, top_k=2, alignment=A)
+    at_load = PoseEstimator.load(workspace / "artifacts" / "merge", grid=estimator.grid, refine_steps=5,
+                                 alignment=A).predict(path, top_k=2)
+    for p, m, q in zip(plain, moved, at_load, strict=True):
+        np.testing.assert_allclose(m.rotation, p.rotation @ A, atol=1e-6)
+        np.testing.assert_allclose(q.rotation, m.rotation, atol=1e-6)
+        np.testing.assert_allclose(pascal_pose_to_rotmat(m.azimuth, m.elevation, m.theta), m.rotation, atol=1e-6)
+        assert m.score == p.score
+    with pytest.raises(ValueError, match="not a rotation"):
+        estimator.predict(path, alignment=np.diag([1.0, 1.0, -1.0]))
+
+
+def test_load_takes_a_workspace_root_and_checks_the_grid_camera(workspace):
+    est = PoseEstimator.load(workspace, grid=COARSE, refine_steps=0)
+    assert est.model_dir == workspace / "artifacts" / "merge"
+    assert est.category == "car" and est.extent[1] == 0.5
+    other = PoseGrid.build(np.eye(3, dtype=np.float32), (est.camera.image_size + 8, 100.0, 5.0), [0.0], [0.0], [0.0])
+    with pytest.raises(ValueError, match="another camera"):
+        PoseEstimator.load(workspace, grid=other)
+    with pytest.raises(ArtifactError):
+        PoseEstimator.load(workspace / "nothing_here")
+    with pytest.raises(ValueError, match="crop_fit"):
+        PoseEstimator.load(workspace, grid=COARSE, crop_fit=0.0)
+    with pytest.raises(ValueError, match="crop_fit"):
+        PoseEstimator.load(workspace, grid=COARSE, crop_fit=[])
+
+
+def test_fit_search_keeps_the_crop_whose_best_hypothesis_scores_highest(estimator, workspace, test_rows, monkeypatch):
+    from meshpose.inference.locate import FIT_SEARCH
+
+    assert estimator.crop_fits == FIT_SEARCH  # fast mode searches by default
+    real = PoseEstimator.estimate_crops
+    seen = {}
+
+    def rescored(self, crops, top_k=3):
+        out = real(self, crops, top_k)
+        seen["n"] = len(crops)
+        # make the fourth fit the best, whatever the model says
+        return [[type(h)(h.rotation, h.azimuth, h.elevation, h.theta, h.score + (10.0 if i == 3 else 0.0))
+                 for h in hyps] for i, hyps in enumerate(out)]
+
+    monkeypatch.setattr(PoseEstimator, "estimate_crops", rescored)
+    image = cv2.cvtColor(cv2.imread(str(workspace / test_rows[0].path)), cv2.COLOR_BGR2RGB)
+    pred = estimator.estimate(image)
+    assert seen["n"] == len(FIT_SEARCH)
+    assert pred.crop.fit == FIT_SEARCH[3] and pred.crop.to_dict()["fit"] == FIT_SEARCH[3]
+    x0, y0, x1, y1 = pred.crop.box
+    assert pred.crop.transform.scale == pytest.approx(FIT_SEARCH[3] * estimator.camera.image_size
+                                                      / max(x1 - x0, y1 - y0))
+    single = PoseEstimator.load(workspace, grid=COARSE, refine_steps=5, crop_fit=0.78)
+    assert single.crop_fits == (0.78,) and single.estimate(image).crop.fit == 0.78
+    assert seen["n"] == 1
+
+
+# ------------------------------------------------------------------------------------------------ overlay
+def test_overlay_is_drawn_on_the_original_image(estimator, workspace, test_rows):
+    pred = estimator.estimate(workspace / test_rows[0].path, top_k=1)
+    picture = estimator.overlay(pred.image, pred.hypotheses[0], pred.crop)
+    assert picture.shape == pred.image.shape and picture.dtype == np.uint8
+    changed = np.any(picture != pred.image, axis=2)
+    assert changed.mean() > 0.01
+    # the drawing is around the object (the box centre), not elsewhere in the image
+    rows, cols = np.nonzero(changed[20:])  # skip the label at the top
+    cu, cv = pred.crop.principal
+    assert abs(np.median(cols) - cu) < 20 and abs(np.median(rows) + 20 - cv) < 20
+    # crop_info=None locates the object again: the same picture
+    again = estimator.overlay(pred.image, pred.hypotheses[0])
+    np.testing.assert_array_equal(again, picture)
+
+
+# --------------------------------------------------------------------------------------- crop and inversion
+def _info(box, camera, shape=(300, 400)) -> CropInfo:
+    image = np.full(shape + (3,), 255, np.uint8)
+    _, transform = crop_object(image, box, camera)
+    return CropInfo(box, "box", transform, camera, shape)
+
+
+@pytest.mark.parametrize("box", [(31.0, 38.0, 111.0, 90.0), (120.5, 10.0, 380.0, 290.0), (5.0, 200.0, 25.0, 260.0)])
+def test_projection_lands_the_origin_at_the_box_centre(box):
+    from scipy.spatial.transform import Rotation
+
+    camera = VirtualCamera(image_size=64)
+    info = _info(box, camera)
+    centre = ((box[0] + box[2]) / 2, (box[1] + box[3]) / 2)
+    S = camera.image_size
+    # the long side spans 0.78 of the crop, centred
+    assert info.transform.scale * max(box[2] - box[0], box[3] - box[1]) == pytest.approx(0.78 * S)
+    np.testing.assert_allclose(info.transform.apply(centre), (S / 2, S / 2), atol=1e-9)
+    points = np.random.default_rng(0).uniform(-0.5, 0.5, (20, 3))
+    for R in Rotation.random(5, random_state=1).as_matrix():
+        np.testing.assert_allclose(info.project(np.zeros((1, 3)), R)[0], centre, atol=1e-9)
+        # composed intrinsics == the crop camera's projection mapped back through the crop
+        uv_crop, _ = project_points(points, R, np.array([0, 0, -camera.distance]), camera.focal_px,
+                                    np.array(camera.principal))
+        np.testing.assert_allclose(info.project(points, R), info.transform.invert(uv_crop), atol=1e-9)
+
+
+def test_crop_pixels_follow_the_transform():
+    # a bright 3×3 square in the original image appears in the crop where transform.apply puts its centre
+    image = np.full((200, 300, 3), 255, np.uint8)
+    image[119:122, 179:182] = (0, 0, 0)  # pixels centred on u = 180.5, v = 120.5 (pixel-centre convention)
+    camera = VirtualCamera(image_size=64)
+    crop, transform = crop_object(image, (150.0, 100.0, 230.0, 160.0), camera)
+    assert crop.shape == (64, 64, 3)
+    dark = 255.0 - crop.astype(float).mean(axis=2)
+    i, j = np.mgrid[:64, :64]
+    found = ((dark * (j + 0.5)).sum() / dark.sum(), (dark * (i + 0.5)).sum() / dark.sum())
+    np.testing.assert_allclose(found, transform.apply([180.5, 120.5]), atol=0.3)
+    # outside the photo is white
+    far, _ = crop_object(image, (280.0, 180.0, 300.0, 200.0), camera)
+    assert (far[-5:, -5:] == 255).all()
+
+
+# -------------------------------------------------------------------------------------------------- locating
+def test_locate_uses_grabcut_on_a_cluttered_background():
+    rng = np.random.default_rng(0)
+    image = rng.integers(60, 140, (120, 160, 3)).astype(np.uint8)
+    image[40:90, 50:120] = (230, 30, 30)
+    assert not is_white_background(image)
+    box, how, mask = locate_object(image)
+    assert how == "grabcut" and mask is not None
+    assert box == pytest.approx((50, 40, 120, 90), abs=4)
+
+
+def test_bad_inputs_are_reported(estimator, tmp_path):
+    with pytest.raises(ObjectNotFoundError):
+        locate_object(np.full((64, 64, 3), 255, np.uint8))
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not a png")
+    with pytest.raises(ImageReadError):
+        estimator.predict(bad)
+    with pytest.raises(ValueError, match="box"):
+        estimator.predict(np.zeros((64, 64, 3), np.uint8), box=(10, 10, 5, 20))
+    with pytest.raises(ValueError, match="uint8"):
+        estimator.predict(np.zeros((64, 64, 3), np.float32))
+    with pytest.raises(ValueError, match="top_k"):
+        estimator.predict(np.zeros((64, 64, 3), np.uint8), top_k=0)
