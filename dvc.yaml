@@ -5,14 +5,38 @@ stages:
     desc: unannotated images (+ hidden ground truth) from the configured source
     cmd: pipeline stage prepare
     deps:
-    - stages/prepare.py
-    - stages/base.py
-    - stages/prepare_sources.py
-    - meshpose/synth
-    - meshpose/datasets
-    - meshpose/render
+    - meshpose/__init__.py
+    - meshpose/backends/__init__.py
+    - meshpose/backends/crop.py
+    - meshpose/datasets/__init__.py
+    - meshpose/datasets/folder.py
+    - meshpose/datasets/kitti.py
+    - meshpose/datasets/pascal3d.py
+    - meshpose/geometry/__init__.py
+    - meshpose/geometry/pose.py
     - meshpose/imageio.py
-    - schemas
+    - meshpose/progress.py
+    - meshpose/render/__init__.py
+    - meshpose/render/rasterizer.py
+    - meshpose/render/shading.py
+    - meshpose/synth/__init__.py
+    - meshpose/synth/emulator.py
+    - meshpose/synth/mesh_folder.py
+    - meshpose/synth/scene.py
+    - meshpose/synth/shapes.py
+    - schemas/__init__.py
+    - schemas/common.py
+    - schemas/evaluate.py
+    - schemas/io.py
+    - schemas/manifest.py
+    - schemas/npz.py
+    - schemas/parquet.py
+    - schemas/prepare.py
+    - stages/__init__.py
+    - stages/base.py
+    - stages/prepare.py
+    - stages/prepare_datasets.py
+    - stages/registry.py
     params:
     - base
     - prepare
@@ -25,11 +49,26 @@ stages:
     cmd: pipeline stage segment
     deps:
     - artifacts/prepare
-    - stages/segment.py
-    - stages/base.py
-    - meshpose/backends
+    - meshpose/__init__.py
+    - meshpose/backends/__init__.py
+    - meshpose/backends/crop.py
+    - meshpose/backends/onnx_session.py
+    - meshpose/backends/segment.py
     - meshpose/imageio.py
-    - schemas
+    - meshpose/progress.py
+    - schemas/__init__.py
+    - schemas/common.py
+    - schemas/evaluate.py
+    - schemas/io.py
+    - schemas/manifest.py
+    - schemas/npz.py
+    - schemas/parquet.py
+    - schemas/prepare.py
+    - schemas/segment.py
+    - stages/__init__.py
+    - stages/base.py
+    - stages/registry.py
+    - stages/segment.py
     params:
     - base
     - segment
@@ -43,13 +82,40 @@ stages:
     deps:
     - artifacts/prepare
     - artifacts/segment
-    - stages/generate.py
+    - meshpose/__init__.py
+    - meshpose/backends/__init__.py
+    - meshpose/backends/ddim.py
+    - meshpose/backends/onnx_session.py
+    - meshpose/backends/zero123.py
+    - meshpose/geometry/__init__.py
+    - meshpose/geometry/pose.py
+    - meshpose/geometry/views.py
+    - meshpose/progress.py
+    - meshpose/render/__init__.py
+    - meshpose/render/rasterizer.py
+    - meshpose/render/shading.py
+    - meshpose/synth/__init__.py
+    - meshpose/synth/emulator.py
+    - meshpose/synth/mesh_folder.py
+    - meshpose/synth/scene.py
+    - meshpose/synth/shapes.py
+    - schemas/__init__.py
+    - schemas/common.py
+    - schemas/evaluate.py
+    - schemas/generate.py
+    - schemas/io.py
+    - schemas/manifest.py
+    - schemas/npz.py
+    - schemas/parquet.py
+    - schemas/prepare.py
+    - schemas/segment.py
+    - stages/__init__.py
     - stages/base.py
-    - meshpose/backends
-    - meshpose/synth
-    - meshpose/render
-    - meshpose/geometry
-    - schemas
+    - stages/catalog/__init__.py
+    - stages/catalog/images.py
+    - stages/catalog/truth.py
+    - stages/generate.py
+    - stages/registry.py
     params:
     - base
     - generate
@@ -62,10 +128,23 @@ stages:
     cmd: pipeline stage superres
     deps:
     - artifacts/generate
-    - stages/superres.py
+    - meshpose/__init__.py
+    - meshpose/backends/__init__.py
+    - meshpose/backends/onnx_session.py
+    - meshpose/backends/superres.py
+    - meshpose/progress.py
+    - schemas/__init__.py
+    - schemas/common.py
+    - schemas/evaluate.py
+    - schemas/generate.py
+    - schemas/io.py
+    - schemas/manifest.py
+    - schemas/npz.py
+    - schemas/parquet.py
+    - stages/__init__.py
     - stages/base.py
-    - meshpose/backends
-    - schemas
+    - stages/registry.py
+    - stages/superres.py
     params:
     - base
     - superres
@@ -78,13 +157,51 @@ stages:
     cmd: pipeline stage train
     deps:
     - artifacts/superres
-    - stages/train.py
+    - meshpose/__init__.py
+    - meshpose/checkpoints.py
+    - meshpose/geometry/__init__.py
+    - meshpose/geometry/pose.py
+    - meshpose/geometry/so3.py
+    - meshpose/geometry/torch_pose.py
+    - meshpose/inference/__init__.py
+    - meshpose/inference/model.py
+    - meshpose/model/__init__.py
+    - meshpose/model/alignment.py
+    - meshpose/model/augment.py
+    - meshpose/model/backgrounds.py
+    - meshpose/model/camera.py
+    - meshpose/model/encoder.py
+    - meshpose/model/flip_labels.py
+    - meshpose/model/losses.py
+    - meshpose/model/merge.py
+    - meshpose/model/neural_mesh.py
+    - meshpose/model/orbit_calibration.py
+    - meshpose/model/resnet.py
+    - meshpose/model/sphere_features.py
+    - meshpose/model/trainer.py
+    - meshpose/model/visual_hull.py
+    - meshpose/progress.py
+    - meshpose/render/__init__.py
+    - meshpose/render/rasterizer.py
+    - meshpose/render/shading.py
+    - schemas/__init__.py
+    - schemas/common.py
+    - schemas/evaluate.py
+    - schemas/generate.py
+    - schemas/io.py
+    - schemas/manifest.py
+    - schemas/merge.py
+    - schemas/model.py
+    - schemas/npz.py
+    - schemas/parquet.py
+    - schemas/train.py
+    - stages/__init__.py
     - stages/base.py
-    - stages/checkpoints.py
-    - meshpose/model
-    - meshpose/render
-    - meshpose/geometry
-    - schemas
+    - stages/catalog/__init__.py
+    - stages/catalog/training_views.py
+    - stages/catalog/views.py
+    - stages/registry.py
+    - stages/train.py
     params:
     - base
     - train
@@ -93,19 +210,57 @@ stages:
         persist: true
         cache: false
   merge:
-    desc: align and merge the instance meshes into one category mesh
+    desc: align and merge the instance meshes into one category model
     cmd: pipeline stage merge
     deps:
     - artifacts/train
     - artifacts/superres
-    - stages/merge.py
+    - meshpose/__init__.py
+    - meshpose/checkpoints.py
+    - meshpose/geometry/__init__.py
+    - meshpose/geometry/pose.py
+    - meshpose/geometry/so3.py
+    - meshpose/geometry/torch_pose.py
+    - meshpose/inference/__init__.py
+    - meshpose/inference/model.py
+    - meshpose/model/__init__.py
+    - meshpose/model/alignment.py
+    - meshpose/model/augment.py
+    - meshpose/model/backgrounds.py
+    - meshpose/model/camera.py
+    - meshpose/model/encoder.py
+    - meshpose/model/flip_labels.py
+    - meshpose/model/losses.py
+    - meshpose/model/merge.py
+    - meshpose/model/neural_mesh.py
+    - meshpose/model/orbit_calibration.py
+    - meshpose/model/resnet.py
+    - meshpose/model/sphere_features.py
+    - meshpose/model/trainer.py
+    - meshpose/model/visual_hull.py
+    - meshpose/progress.py
+    - meshpose/render/__init__.py
+    - meshpose/render/rasterizer.py
+    - meshpose/render/shading.py
+    - schemas/__init__.py
+    - schemas/common.py
+    - schemas/evaluate.py
+    - schemas/generate.py
+    - schemas/io.py
+    - schemas/manifest.py
+    - schemas/merge.py
+    - schemas/model.py
+    - schemas/npz.py
+    - schemas/parquet.py
+    - schemas/train.py
+    - stages/__init__.py
     - stages/base.py
-    - stages/train.py
-    - stages/checkpoints.py
-    - meshpose/model
-    - meshpose/render
-    - meshpose/geometry
-    - schemas
+    - stages/catalog/__init__.py
+    - stages/catalog/models.py
+    - stages/catalog/training_views.py
+    - stages/catalog/views.py
+    - stages/merge.py
+    - stages/registry.py
     params:
     - base
     - train
@@ -114,34 +269,137 @@ stages:
     - artifacts/merge:
         persist: true
         cache: false
+  upper_bound:
+    desc: 'the same training on exact views with true poses: the bound of every result'
+    cmd: pipeline stage upper_bound
+    deps:
+    - artifacts/prepare
+    - artifacts/segment
+    - artifacts/generate
+    - artifacts/superres
+    - meshpose/__init__.py
+    - meshpose/backends/__init__.py
+    - meshpose/backends/onnx_session.py
+    - meshpose/backends/superres.py
+    - meshpose/checkpoints.py
+    - meshpose/geometry/__init__.py
+    - meshpose/geometry/pose.py
+    - meshpose/geometry/torch_pose.py
+    - meshpose/inference/__init__.py
+    - meshpose/inference/model.py
+    - meshpose/model/__init__.py
+    - meshpose/model/augment.py
+    - meshpose/model/backgrounds.py
+    - meshpose/model/camera.py
+    - meshpose/model/encoder.py
+    - meshpose/model/losses.py
+    - meshpose/model/neural_mesh.py
+    - meshpose/model/resnet.py
+    - meshpose/model/trainer.py
+    - meshpose/progress.py
+    - meshpose/render/__init__.py
+    - meshpose/render/rasterizer.py
+    - meshpose/render/shading.py
+    - meshpose/synth/__init__.py
+    - meshpose/synth/emulator.py
+    - meshpose/synth/mesh_folder.py
+    - meshpose/synth/scene.py
+    - meshpose/synth/shapes.py
+    - schemas/__init__.py
+    - schemas/common.py
+    - schemas/evaluate.py
+    - schemas/generate.py
+    - schemas/io.py
+    - schemas/manifest.py
+    - schemas/merge.py
+    - schemas/model.py
+    - schemas/npz.py
+    - schemas/parquet.py
+    - schemas/prepare.py
+    - schemas/segment.py
+    - stages/__init__.py
+    - stages/base.py
+    - stages/catalog/__init__.py
+    - stages/catalog/configs.py
+    - stages/catalog/images.py
+    - stages/catalog/truth.py
+    - stages/catalog/views.py
+    - stages/registry.py
+    - stages/upper_bound.py
+    params:
+    - base
+    - train
+    - upper_bound
+    outs:
+    - artifacts/upper_bound:
+        persist: true
+        cache: false
   evaluate:
-    desc: render-and-compare pose estimation on the test split, with the upper bound
+    desc: render-and-compare pose estimation on the test split, each protocol's model scored
     cmd: pipeline stage evaluate
     deps:
     - artifacts/merge
+    - artifacts/upper_bound
     - artifacts/segment
     - artifacts/prepare
-    - stages/evaluate.py
-    - stages/base.py
-    - stages/upper_bound.py
-    - stages/train.py
-    - stages/generate.py
-    - stages/superres.py
-    - stages/checkpoints.py
-    - meshpose/model
-    - meshpose/render
-    - meshpose/geometry
-    - meshpose/metrics.py
-    - meshpose/viz.py
-    - meshpose/synth
-    - meshpose/backends
+    - meshpose/__init__.py
+    - meshpose/backends/__init__.py
+    - meshpose/backends/crop.py
+    - meshpose/backends/onnx_session.py
+    - meshpose/backends/segment.py
+    - meshpose/checkpoints.py
+    - meshpose/geometry/__init__.py
+    - meshpose/geometry/pose.py
+    - meshpose/geometry/so3.py
+    - meshpose/geometry/torch_pose.py
     - meshpose/imageio.py
-    - schemas
+    - meshpose/inference/__init__.py
+    - meshpose/inference/grid.py
+    - meshpose/inference/locate.py
+    - meshpose/inference/model.py
+    - meshpose/inference/predictor.py
+    - meshpose/inference/reference.py
+    - meshpose/inference/refine.py
+    - meshpose/inference/scoring.py
+    - meshpose/inference/search.py
+    - meshpose/metrics.py
+    - meshpose/model/__init__.py
+    - meshpose/model/augment.py
+    - meshpose/model/backgrounds.py
+    - meshpose/model/camera.py
+    - meshpose/model/encoder.py
+    - meshpose/model/losses.py
+    - meshpose/model/neural_mesh.py
+    - meshpose/model/resnet.py
+    - meshpose/model/trainer.py
+    - meshpose/progress.py
+    - meshpose/render/__init__.py
+    - meshpose/render/rasterizer.py
+    - meshpose/render/shading.py
+    - meshpose/viz.py
+    - schemas/__init__.py
+    - schemas/common.py
+    - schemas/evaluate.py
+    - schemas/io.py
+    - schemas/manifest.py
+    - schemas/merge.py
+    - schemas/model.py
+    - schemas/npz.py
+    - schemas/parquet.py
+    - schemas/prepare.py
+    - schemas/segment.py
+    - schemas/train.py
+    - stages/__init__.py
+    - stages/base.py
+    - stages/catalog/__init__.py
+    - stages/catalog/images.py
+    - stages/catalog/models.py
+    - stages/catalog/test_split.py
+    - stages/evaluate.py
+    - stages/evaluate_report.py
+    - stages/registry.py
     params:
     - base
-    - generate
-    - superres
-    - train
     - evaluate
     outs:
     - artifacts/evaluate:

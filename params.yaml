@@ -34,7 +34,7 @@ prepare:
   include_coarse: false
 segment:
   backend: threshold
-  test_backend: box
+  test_backend: null
   encoder_path: null
   decoder_path: null
   crop_size: 256
@@ -95,18 +95,37 @@ train:
 merge:
   strategy: robust
   tau_merge: 0.8
-  anchor: null
   num_rotations: 8000
   top_k: 3
   finetune_epochs: 2
+  anchor: null
+upper_bound:
+  enabled: true
 evaluate:
   mode: fast
-  protocols: [zero_annotation, upper_bound]
   azimuth_step_deg: 7.5
   elevation_deg: [-60.0, 75.0, 7.5]
   theta_deg: [-45.0, 45.0, 7.5]
   top_k: 3
   refine_steps: 30
   background_weight: 0.0
+  reference_steps: 300
+  protocols: [zero_annotation, upper_bound]
+  crop: known
   max_images: null
   overlays: 6
+few_shot:
+  k: 7
+  unannotated: true
+  rescale: true
+  epochs: null
+supervised:
+  azimuth_bins: 24
+  elevation_bins: 18
+  elevation_range_deg: [-90.0, 90.0]
+  theta_bins: 18
+  theta_range_deg: [-45.0, 45.0]
+  k: 7
+  data: views
+  epochs: null
+  rescale: true

@@ -5,10 +5,10 @@ Two cases.
 Real model (``--workspace DIR``): a workspace with a trained model (``artifacts/merge``: encoder.pt,
 category_mesh.npz) and its test set (``artifacts/prepare``, with ground truth). The test crops and feature maps
 are made exactly as ``stages.evaluate.run`` makes them (one encoder pass, shared by both modes, timed apart);
-then, image by image and side by side, the fast mode as evaluate calls it (``PoseEstimatorRun``: the evaluate
+then, image by image and side by side, the fast mode as evaluate calls it (``PoseEstimator``: the evaluate
 grid, top_k, refine_steps of the workspace's evaluate config, default azimuth step 7.5°, elevation −60..75°,
 theta −45..45° step 7.5°, top-3, 30 refinement steps) and the reference mode as evaluate calls it (the same
-``PoseEstimatorRun``: ``estimate_pose_reference`` with NeMo's defaults, 144 initial poses, 300 Adam steps,
+``PoseEstimator``: ``estimate_pose_reference`` with NeMo's defaults, 144 initial poses, 300 Adam steps,
 lr 0.05). Accuracy: evaluate's zero-annotation protocol (``stages.evaluate.zero_annotation``: one image, drawn
 by the seed, aligns the frame and is left out). ``--ref-images N`` runs the reference on the first N images only
 (stated in the output; the fast mode's metrics on the same subset are printed too). The workspace is only read.
@@ -49,10 +49,13 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from a checkout
 
+from benchmarks.dense_search import estimate_pose_dense  # noqa: E402
+from benchmarks.synthetic_maps import synthetic_feature_map  # noqa: E402
 from meshpose.geometry.pose import geodesic_distance, pascal_pose_to_rotmat  # noqa: E402
+from meshpose.inference.grid import PoseGrid  # noqa: E402
+from meshpose.inference.reference import estimate_pose_reference  # noqa: E402
+from meshpose.inference.search import estimate_pose  # noqa: E402
 from meshpose.model.camera import VirtualCamera  # noqa: E402
-from meshpose.model.pose_reference import estimate_pose_reference  # noqa: E402
-from meshpose.model.pose_search import PoseGrid, estimate_pose, synthetic_feature_map  # noqa: E402
 
 
 def make_case(rng: np.random.Generator, vertices, features, camera, noise: float, seed: int):
@@ -97,63 +100,55 @@ def _evaluate_settings(ws_root: Path) -> tuple[dict, dict]:
 
 def run_workspace(args) -> None:
     """Fast vs reference, side by side, on a workspace's trained model and test crops (module docstring)."""
+    from meshpose.inference.model import load_category_model
+    from meshpose.inference.predictor import PoseEstimator, SearchSettings
     from meshpose.model.trainer import extract_features
-    from schemas.merge import CATEGORY_MESH_NPZ
-    from schemas.npz import read_npz
     from stages.base import BaseConfig, Workspace
-    from stages.checkpoints import load_encoder
-    from stages.evaluate import Config, PoseEstimatorRun, crop_test_images, load_test_set, zero_annotation
+    from stages.catalog.test_split import TestSet, test_set
+    from stages.evaluate import zero_annotation
 
     ws = Workspace(args.workspace.resolve())
     base_params, eval_params = _evaluate_settings(ws.root)
     base = BaseConfig(**{k: v for k, v in base_params.items() if k in BaseConfig.model_fields})
-    cfg = Config(**{k: v for k, v in eval_params.items() if k in Config.model_fields})
+    cfg = SearchSettings.from_section(eval_params)
     repeats = 5 if args.repeats is None else args.repeats
 
     t0 = time.perf_counter()
-    tests = load_test_set(ws, cfg.max_images)
-    encoder, settings = load_encoder(ws.stage_dir("merge") / "encoder.pt")
-    mesh = read_npz(ws.stage_dir("merge") / "category_mesh.npz", CATEGORY_MESH_NPZ)
-    camera = VirtualCamera(image_size=settings["image_size"], focal_px=settings["focal_px"],
-                           distance=settings["distance"], feature_stride=settings["stride"])
-    crops = crop_test_images(tests, camera)
+    tests = test_set(ws, base.category, eval_params.get("max_images"))
+    model = load_category_model(ws.stage_dir("merge"))
+    camera = model.camera
+    crops = tests.known_crops(camera)
     load_s = time.perf_counter() - t0
     n = len(crops)
     n_ref = n if args.ref_images <= 0 else min(args.ref_images, n)
 
-    encoder_s = timed(lambda: extract_features(encoder, crops, batch_size=16))[1]        # warm-up
-    maps, encoder_s = timed(lambda: extract_features(encoder, crops, batch_size=16))
-    feats = torch.as_tensor(np.asarray(mesh["features"], np.float32))
-    fast_cfg = cfg.model_copy(update={"mode": "fast"})
-    estimator, grid_s = timed(lambda: PoseEstimatorRun(fast_cfg, camera, mesh["vertices"], mesh["faces"]))
-    _, first_s = timed(lambda: estimator._one(maps[0], feats))       # builds (and caches) the search tables
-    estimator._one(maps[0], feats)
+    encoder_s = timed(lambda: extract_features(model.encoder, crops, batch_size=16))[1]        # warm-up
+    maps, encoder_s = timed(lambda: extract_features(model.encoder, crops, batch_size=16))
+    estimator, grid_s = timed(lambda: PoseEstimator(model, cfg.model_copy(update={"mode": "fast"})))
+    _, first_s = timed(lambda: estimator.estimate_maps(maps[:1]))       # builds (and caches) the search tables
+    ref_estimator = PoseEstimator(model, cfg.model_copy(update={"mode": "reference"}), crop_fit=0.78)
 
-    ref_estimator = PoseEstimatorRun(cfg.model_copy(update={"mode": "reference"}), camera, mesh["vertices"],
-                                     mesh["faces"])
+    def reference(i):        # as evaluate's reference mode: NeMo's defaults
+        return ref_estimator.estimate_maps(maps[i:i + 1])[0]
 
-    def reference(fmap):        # as evaluate's reference mode: estimate_pose_reference with NeMo's defaults
-        return ref_estimator._one(fmap, feats)
-
-    reference(maps[0])                                                                   # warm-up
+    reference(0)                                                                   # warm-up
     fast_hyps, ref_hyps, fast_times, ref_times = [], [], [], []
     for i in range(n):                              # side by side: both modes on the same image, one after the other
         runs = []
         for _ in range(repeats):
-            hyps, dt = timed(lambda i=i: estimator._one(maps[i], feats))
+            hyps, dt = timed(lambda i=i: estimator.estimate_maps(maps[i:i + 1])[0])
             runs.append(dt)
         fast_hyps.append(hyps)
         fast_times.append(statistics.median(runs))
         if i < n_ref:
-            hyps, dt = timed(lambda i=i: reference(maps[i]))
+            hyps, dt = timed(lambda i=i: reference(i))
             ref_hyps.append(hyps)
             ref_times.append(dt)
         print(f"  image {i + 1}/{n}: fast {fast_times[-1] * 1e3:.1f} ms"
               + (f", reference {ref_times[-1]:.2f} s" if i < n_ref else ""), file=sys.stderr, flush=True)
 
     def protocol(hyps, count):
-        subset = {k: (v[:count] if isinstance(v, (list, np.ndarray)) else v) for k, v in tests.items()}
-        metrics = zero_annotation(subset, hyps[:count], base, base.category)[0]
+        metrics = zero_annotation(TestSet(tests.category, tests.images[:count]), hyps[:count], base.seed)[0]
         return {"images": count, "acc30": metrics.acc30, "acc10": metrics.acc10, "median_deg": metrics.median_deg,
                 "acc30_top3": metrics.acc30_top3, "scored": metrics.count, "aligner_image": metrics.aligner_image}
 
@@ -177,7 +172,7 @@ def run_workspace(args) -> None:
                    "reference": {"initial_poses": 144, "steps": 300, "lr": 0.05, "repeats": 1},
                    "camera": {"image_size": camera.image_size, "focal_px": camera.focal_px,
                               "distance": camera.distance, "feature_stride": camera.feature_stride},
-                   "mesh_vertices": int(len(mesh["vertices"])), "feature_dim": int(feats.shape[1]),
+                   "mesh_vertices": int(len(model.vertices)), "feature_dim": int(model.features.shape[1]),
                    "seed": base.seed, "category": base.category},
         "torch_threads": torch.get_num_threads(),
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
@@ -187,7 +182,7 @@ def run_workspace(args) -> None:
     }
     subset_note = "all images" if n_ref == n else f"the first {n_ref} of the {n} images (fast: same subset)"
     print(f"pose search on {ws.root}: {n} test images, feature maps {tuple(maps.shape[1:])}, mesh K="
-          f"{len(mesh['vertices'])}, torch threads {result['torch_threads']}, OMP_WAIT_POLICY="
+          f"{len(model.vertices)}, torch threads {result['torch_threads']}, OMP_WAIT_POLICY="
           f"{result['omp_wait_policy'] or 'unset'}")
     print(f"fast: evaluate grid {estimator.grid.num_poses} poses (built once in {grid_s:.2f} s; first call with "
           f"search tables {first_s:.2f} s), top_k {cfg.top_k}, refine_steps {cfg.refine_steps}, {repeats} runs/image; "
@@ -253,9 +248,10 @@ def main() -> None:
     cases = [make_case(rng, vertices, features, camera, args.noise, seed=i) for i in range(args.cases)]
     V_dev, F_dev, faces_dev = vertices.to(device), features.to(device), faces.to(device)
 
+    search = estimate_pose_dense if args.fast_method == "dense" else estimate_pose
+
     def fast(fm):
-        return estimate_pose(fm.to(device), V_dev, F_dev, camera, grid, top_k=args.top_k,
-                             refine_steps=args.refine_steps, method=args.fast_method)
+        return search(fm.to(device), V_dev, F_dev, camera, grid, top_k=args.top_k, refine_steps=args.refine_steps)
 
     def reference(fm):
         return estimate_pose_reference(fm.to(device), V_dev, faces_dev, F_dev, camera, steps=args.ref_steps)

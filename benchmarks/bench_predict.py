@@ -19,10 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
+from meshpose.inference.locate import FIT_SEARCH, crop_object, locate_object
+from meshpose.inference.predictor import PoseEstimator
 from meshpose.metrics import alignment_from_one, rotation_errors_deg
 from stages.base import Workspace
-from stages.estimator import FIT_SEARCH, PoseEstimator, crop_object, locate_object
-from stages.evaluate import crop_test_images, load_test_set
+from stages.catalog.test_split import test_set
 
 
 def report(label: str, R: np.ndarray, G: np.ndarray, aligner: int) -> None:
@@ -41,21 +42,22 @@ def main() -> None:
     fits = [float(f) for f in args.fits.split(",")]
     ws = Workspace(args.workspace)
     est = PoseEstimator.load(args.workspace / "artifacts" / "merge")
-    tests = load_test_set(ws, None)
-    G, cam = tests["R_gt"], est.camera
+    tests = test_set(ws, "car")
+    G, cam = tests.rotations, est.camera
+    pictures = [t.load() for t in tests.images]
     metrics = json.loads((args.workspace / "artifacts" / "metrics.json").read_text())
     aligner_id = next(r["aligner_image"] for r in metrics["results"] if r["protocol"] == "zero_annotation")
-    k = tests["ids"].index(aligner_id)
-    boxes = [locate_object(image)[0] for image in tests["images"]]
+    k = tests.ids.index(aligner_id)
+    boxes = [locate_object(image)[0] for image in pictures]
     print(f"{len(G)} test images, aligner {aligner_id}\n")
     print("| crop | acc30 | acc10 | median ° | acc30 mean over aligners |\n|---|---|---|---|---|")
     t0 = time.perf_counter()
-    known = est.estimate_crops(crop_test_images(tests, cam), 1)
+    known = est.estimate_crops(tests.known_crops(cam), 1)
     report("evaluate: known centre and scale", np.array([h[0].rotation for h in known]), G, k)
     per_fit = {}
     for fit in fits:
         crops = np.stack([crop_object(image, box, cam, fit)[0]
-                          for image, box in zip(tests["images"], boxes, strict=True)])
+                          for image, box in zip(pictures, boxes, strict=True)])
         per_fit[fit] = est.estimate_crops(crops, 1)
         report(f"box, fit {fit:.2f}", np.array([h[0].rotation for h in per_fit[fit]]), G, k)
     best = [max(fits, key=lambda f: per_fit[f][i][0].score) for i in range(len(G))]
@@ -63,7 +65,7 @@ def main() -> None:
            np.array([per_fit[best[i]][i][0].rotation for i in range(len(G))]), G, k)
     searching = PoseEstimator.load(args.workspace / "artifacts" / "merge", crop_fit=fits)
     t1 = time.perf_counter()
-    predictions = [searching.estimate(image, top_k=3) for image in tests["images"]]
+    predictions = [searching.estimate(image, top_k=3) for image in pictures]
     per_image = (time.perf_counter() - t1) / len(G)
     report("PoseEstimator.estimate (top-3, the same search)",
            np.array([p.hypotheses[0].rotation for p in predictions]), G, k)

@@ -14,7 +14,6 @@ import argparse
 import json
 import os
 import platform
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -22,9 +21,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from meshpose.backends.zero123 import ZERO123_FILES, Zero123OnnxGenerator  # noqa: E402
+from meshpose.backends.zero123 import ZERO123_FILES, Zero123OnnxGenerator
 
 SCHEDULER = {"_class_name": "DDIMScheduler", "beta_end": 0.012, "beta_schedule": "scaled_linear",
              "beta_start": 0.00085, "clip_sample": False, "num_train_timesteps": 1000,
@@ -72,14 +69,10 @@ def stub_sessions(timestep: str) -> dict:
     }
 
 
-def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--views", type=int, default=84)
-    p.add_argument("--steps", type=int, default=50)
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--timestep", choices=["float", "int64"], default="int64")
-    p.add_argument("--json", type=Path, default=None)
-    a = p.parse_args(argv)
+def measure(views: int = 84, steps: int = 50, repeats: int = 5, timestep: str = "int64") -> dict:
+    """The sampler's overhead per DDIM step (ms) over ``repeats`` runs of ``steps`` steps for ``views`` views, with
+    zero-cost stub sessions."""
+    a = SimpleNamespace(views=views, steps=steps, repeats=repeats, timestep=timestep)
     assert set(stub_sessions("float")) == set(ZERO123_FILES)
     with tempfile.TemporaryDirectory() as tmp:
         (Path(tmp) / "scheduler").mkdir()
@@ -110,6 +103,18 @@ def main(argv=None) -> dict:
                     "cpus": os.cpu_count(), "numpy": np.__version__},
         "date": time.strftime("%Y-%m-%d"),
     }
+    return result
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--views", type=int, default=84)
+    p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--timestep", choices=["float", "int64"], default="int64")
+    p.add_argument("--json", type=Path, default=None)
+    a = p.parse_args(argv)
+    result = measure(a.views, a.steps, a.repeats, a.timestep)
     o = result["overhead_ms_per_step"]
     print(f"sampler overhead per step, {a.views} views (UNet batch {2 * a.views}), {a.steps} steps × {a.repeats}: "
           f"median {o['median']:.3f} ms (p10 {o['p10']:.3f}, p90 {o['p90']:.3f}, max {o['max']:.3f}); "

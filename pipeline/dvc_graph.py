@@ -1,7 +1,7 @@
 """dvc.yaml, generated from the stage registry: one DVC stage per stage module.
 
 Each stage: ``cmd: pipeline stage <name>``; ``deps``: its upstream stages' folders, plus (in the repository
-root only) its own code (``stages/<name>.py``, ``stages/base.py``, the registry's ``code`` paths, ``schemas``);
+root only) its own code: every project file its module imports, directly or not (``StageSpec.code_files``);
 ``params``: the registry's sections (``base`` + its own, + any it also reads); ``outs``:
 ``artifacts/<name>`` with ``persist: true`` (a crashed stage resumes per object; the stages skip finished
 objects by hash) and ``cache: false``; evaluate also declares the metrics and plots.
@@ -46,14 +46,16 @@ def flavour_of(root: str | Path) -> Flavour:
     return "repo" if is_source_tree(root) else "workspace"
 
 
-def code_deps(spec) -> list[str]:
-    return [f"stages/{spec.name}.py", "stages/base.py", *spec.code, "schemas"]
+def code_deps(spec, root: Path | None = None) -> list[str]:
+    """The stage's code files (its module's import closure) under the source tree ``root`` (default: this
+    installation's), relative to it."""
+    return spec.code_files(Path(root) if root is not None else None)
 
 
-def stage_entry(spec, flavour: Flavour) -> dict[str, Any]:
+def stage_entry(spec, flavour: Flavour, root: Path | None = None) -> dict[str, Any]:
     deps = [f"artifacts/{up}" for up in spec.upstream]
     if flavour == "repo":
-        deps += code_deps(spec)
+        deps += code_deps(spec, root)
     deps = list(dict.fromkeys(deps))
     entry: dict[str, Any] = {}
     if spec.description:
@@ -70,13 +72,18 @@ def stage_entry(spec, flavour: Flavour) -> dict[str, Any]:
     return entry
 
 
-def build_dvc_yaml(flavour: Flavour = "repo", registry: dict | None = None) -> dict[str, Any]:
+def build_dvc_yaml(flavour: Flavour = "repo", registry: dict | None = None,
+                   root: Path | None = None) -> dict[str, Any]:
+    """The DVC graph: every stage of the registry but the optional ones (the bench runs those itself); the repo
+    flavour's code deps are read from the source tree ``root`` (default: this installation's)."""
     registry = get_registry() if registry is None else registry
-    return {"stages": {name: stage_entry(spec, flavour) for name, spec in registry.items()}}
+    return {"stages": {name: stage_entry(spec, flavour, root) for name, spec in registry.items()
+                       if not getattr(spec, "optional", False)}}
 
 
-def render_dvc_yaml(flavour: Flavour = "repo", registry: dict | None = None) -> str:
-    body = yaml.safe_dump(build_dvc_yaml(flavour, registry), sort_keys=False, default_flow_style=False, width=120)
+def render_dvc_yaml(flavour: Flavour = "repo", registry: dict | None = None, root: Path | None = None) -> str:
+    body = yaml.safe_dump(build_dvc_yaml(flavour, registry, root), sort_keys=False, default_flow_style=False,
+                          width=120)
     return _HEADER[flavour] + body
 
 
@@ -85,7 +92,8 @@ def write_dvc_yaml(root: str | Path, flavour: Flavour | None = None) -> bool:
     from schemas.io import atomic_write_text
 
     root = Path(root)
-    text = render_dvc_yaml(flavour or flavour_of(root))
+    flavour = flavour or flavour_of(root)
+    text = render_dvc_yaml(flavour, root=root if flavour == "repo" else None)
     path = root / DVC_FILE
     if path.is_file() and path.read_text() == text:
         return False
@@ -100,7 +108,9 @@ def dag_lines(registry: dict | None = None) -> list[str]:
     lines = []
     for name, spec in registry.items():
         arrow = f"  <- {', '.join(spec.upstream)}" if spec.upstream else ""
-        lines.append(f"{name:<{width}}{arrow}")
+        optional = "   (optional: not in dvc.yaml; `pipeline stage` or `pipeline bench` runs it)" \
+            if getattr(spec, "optional", False) else ""
+        lines.append(f"{name:<{width}}{arrow}{optional}")
     return lines
 
 

@@ -56,7 +56,7 @@ def read_alignment(path: Path | None):
         return None
     import numpy as np
 
-    from stages.estimator import check_rotation
+    from meshpose.inference.locate import check_rotation
 
     try:
         if path.suffix == ".npy":
@@ -149,18 +149,21 @@ def _predict(images: list[Path], model: Path, out: Path, top_k: int, box, alignm
     import numpy as np
 
     from meshpose.imageio import ImageReadError
+    from meshpose.inference.locate import ObjectNotFoundError
+    from meshpose.inference.predictor import PoseEstimator, resolve_model_dir
     from pipeline.cli import console, err
     from schemas.io import atomic_write_text
     from schemas.parquet import write_rows
     from stages.base import ConfigError
-    from stages.estimator import ObjectNotFoundError, PoseEstimator
 
     if mode not in ("fast", "reference"):
         raise ConfigError(f"--mode must be 'fast' or 'reference', got {mode!r}")
     paths = expand_images(images)
     if not paths:
         raise ConfigError("no images given (folders hold no .png/.jpg/... files)")
-    estimator = PoseEstimator.load(model, mode=_mode(mode), alignment=alignment, device=device, crop_fit=crop_fit)
+    folder = resolve_model_dir(model)
+    estimator = PoseEstimator.load(folder, search_settings_of(folder), mode=_mode(mode), alignment=alignment,
+                                   device=device, crop_fit=crop_fit)
     out.mkdir(parents=True, exist_ok=True)
     frame = "object frame (aligned)" if alignment is not None else "learned category frame"
     rows: list[PredictRow] = []
@@ -202,6 +205,18 @@ def _predict(images: list[Path], model: Path, out: Path, top_k: int, box, alignm
     else:
         err.print(f"[red]no image could be processed ({failed} skipped)[/red]")
         raise typer.Exit(1)
+
+
+def search_settings_of(model_dir: Path):
+    """The pose search a model's own run used: the ``evaluate`` section of the workspace's params.yaml when the
+    model folder sits in a workspace (``<ws>/artifacts/<stage>``), else the defaults."""
+    from meshpose.inference.predictor import SearchSettings
+    from pipeline.params import PARAMS_FILE, load_params
+
+    params_file = Path(model_dir).resolve().parent.parent / PARAMS_FILE
+    if not params_file.is_file():
+        return SearchSettings()
+    return SearchSettings.from_section(load_params(params_file).get("evaluate"))
 
 
 def _mode(mode: str) -> Literal["fast", "reference"]:

@@ -1,5 +1,5 @@
-"""What every stage shares: the workspace layout, the config base class, the resumable per-object map,
-and the manifest writer."""
+"""What every stage shares: the workspace layout, the config base class (and typed views of other stages'
+sections), the resumable per-object map, and the manifest writer."""
 
 from __future__ import annotations
 
@@ -17,7 +17,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from schemas.io import atomic_write_text, file_sha256
 from schemas.manifest import Rejected, StageManifest, config_hash, write_manifest
 
-STAGE_NAMES = ("prepare", "segment", "generate", "superres", "train", "merge", "evaluate")
+Model = TypeVar("Model", bound=BaseModel)
+
+STAGE_NAMES = ("prepare", "segment", "generate", "superres", "train", "merge", "upper_bound", "evaluate")
+# Stages outside the default DVC graph: the bench's annotated protocols (run with `pipeline stage NAME`).
+OPTIONAL_STAGES = ("few_shot", "supervised")
 
 
 class ConfigError(ValueError):
@@ -80,16 +84,22 @@ def check_device(v: str) -> str:
     return v
 
 
-def check_grid(v: tuple[float, float, float], limit: float | None = None) -> tuple[float, float, float]:
-    """A (low, high, step) degree grid: step > 0, low ≤ high, and |values| ≤ limit when given."""
-    low, high, step = v
-    if step <= 0:
-        raise ValueError(f"(low, high, step) = {tuple(v)}: step must be > 0")
-    if low > high:
-        raise ValueError(f"(low, high, step) = {tuple(v)}: low must be ≤ high")
-    if limit is not None and max(abs(low), abs(high)) > limit:
-        raise ValueError(f"(low, high, step) = {tuple(v)}: values must lie within ±{limit}°")
-    return v
+def section_as(params: dict[str, Any], section: str, model: type[Model]) -> Model:
+    """The keys of another stage's params ``section`` that ``model`` declares, validated by it (its owning stage
+    validates the whole section); e.g. merge reads the ``train`` section as a ``TrainConfig``."""
+    values = params.get(section, {}) or {}
+    try:
+        return model.model_validate({k: v for k, v in values.items() if k in model.model_fields})
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(section, exc, values)) from None
+
+
+def set_threads(base: BaseConfig) -> None:
+    """torch's CPU threads from ``base.threads`` (0 keeps torch's default: all cores)."""
+    if base.threads:
+        import torch
+
+        torch.set_num_threads(base.threads)
 
 
 @dataclass(frozen=True)
@@ -266,3 +276,16 @@ def record_run_info(out_dir: Path, **values: Any) -> None:
     path = Path(out_dir) / "run_info.json"
     info = _read_marker(path) or {}
     atomic_write_text(path, json.dumps(info | values))
+
+
+def write_protocol_outcome(out_dir: Path, metrics, rows, info: dict[str, Any]) -> list[Path]:
+    """An annotated protocol's scored result beside its model: ``metrics.json`` ({"metrics": ProtocolMetrics,
+    "info": {...}}) and ``predictions.parquet`` (PredictionRow, no alignment). Returns the two paths."""
+    from schemas.evaluate import PredictionRow
+    from schemas.parquet import write_rows
+
+    out_dir = Path(out_dir)
+    write_rows(out_dir / "predictions.parquet", rows, PredictionRow)
+    atomic_write_text(out_dir / "metrics.json", json.dumps({"metrics": metrics.model_dump(mode="json"),
+                                                            "info": info}, indent=2, default=float))
+    return [out_dir / "metrics.json", out_dir / "predictions.parquet"]

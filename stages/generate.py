@@ -1,4 +1,4 @@
-"""Stage `generate`: the novel-view set of each training object (DESIGN §1 step 2).
+"""Stage `generate`: the novel-view set of each training object (the paper's Zero-1-to-3 step).
 
 Backends: `zero123_onnx` (a user's exported Zero-1-to-3 folder, run by onnxruntime) or `emulator` (synthetic
 world only: re-renders the hidden instance on Zero-1-to-3's *true* orbit with honest pose noise). Either way the
@@ -19,11 +19,11 @@ from meshpose.geometry.views import nominal_view_rotmat, paper_view_grid_deg
 from schemas.generate import VIEWS_NPZ, TrueViewPoseRow, ViewRow
 from schemas.manifest import StageManifest, config_hash
 from schemas.npz import read_npz, write_npz
-from schemas.parquet import read_rows, write_rows
-from schemas.prepare import SHAPE_NPZ, GtPoseRow, HiddenInstanceRow
+from schemas.parquet import write_rows
 from schemas.segment import CROP_NPZ, SegmentRow
 from stages.base import (
     BaseConfig,
+    ConfigError,
     StageConfig,
     StageResult,
     Workspace,
@@ -34,6 +34,8 @@ from stages.base import (
     parse_shard,
     require_usable,
 )
+from stages.catalog.images import training_segments
+from stages.catalog.truth import HiddenTruth
 
 STAGE = "generate"
 
@@ -59,7 +61,7 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     base, cfg = BaseConfig.from_params(params), Config.from_params(params)
     out = ws.stage_dir(STAGE)
     segments_table = ws.stage_dir("segment") / "segments.parquet"
-    objects = [r for r in read_rows(segments_table, SegmentRow) if r.split == "train" and r.status == "ok"]
+    objects = training_segments(ws)
     require_usable(STAGE, len(objects), "segmented training objects")
     deltas = paper_view_grid_deg(cfg.num_views)
     generate_one = _emulator(cfg, base, ws, deltas) if cfg.backend == "emulator" else _zero123(cfg, base, ws, deltas)
@@ -107,33 +109,22 @@ def _inputs(ws: Workspace, cfg: Config, row: SegmentRow) -> str:
 def _emulator(cfg: Config, base: BaseConfig, ws: Workspace, deltas: np.ndarray):
     """The emulator reads the hidden shape and true pose of each object (it plays the diffusion model, which
     'knows' the object from the image): nothing of it reaches the views table."""
-    from meshpose.synth import EmulatorNoise, Shape, emulate_views
+    from meshpose.synth import EmulatorNoise, emulate_views
 
-    hidden = ws.hidden_dir("prepare")
-    gt = {r.image_id: r for r in read_rows(hidden / "gt_poses.parquet", GtPoseRow)}
-    inst = {r.image_id: r for r in read_rows(hidden / "instances.parquet", HiddenInstanceRow)}
+    truth = HiddenTruth(ws)
     noise = EmulatorNoise(sigma_azimuth_deg=cfg.sigma_azimuth_deg, sigma_elevation_deg=cfg.sigma_elevation_deg,
                           janus_p=cfg.janus_p, blur_sigma_px=cfg.blur_sigma_px, color_shift=cfg.color_shift,
                           texture_noise=cfg.texture_noise)
-    crop_size = None
 
     def generate(row: SegmentRow):
-        nonlocal crop_size
-        if crop_size is None:
-            crop_size = read_npz(ws.resolve(row.crop_path), CROP_NPZ)["image"].shape[0]
-        g, i = gt[row.image_id], inst[row.image_id]
-        arrays = read_npz(hidden / "shapes" / f"{i.shape_id}.npz", SHAPE_NPZ)
-        shape = Shape(name=i.shape_id, category=base.category, **arrays)
-        # Zero-1-to-3 keeps the input's camera: the crop's effective focal, rescaled to the view size.
-        focal = i.focal_px * row.crop_scale * cfg.image_size / crop_size
-        pose = np.radians([g.azimuth_deg, g.elevation_deg, g.theta_deg])
+        inst = truth.instance(row, cfg.image_size, base.category)
         rng = np.random.default_rng([base.seed, _stable_int(row.image_id)])
-        views = emulate_views(shape, pose, deltas, cfg.image_size, focal, g.distance, noise, rng)
-        truth = [{"azimuth_deg": float(np.degrees(p[0])), "elevation_deg": float(np.degrees(p[1])),
-                  "theta_deg": float(np.degrees(p[2])), "janus": bool(j),
-                  "rotation": pascal_pose_to_rotmat(*p).ravel().tolist()}
-                 for p, j in zip(views.true_poses, views.janus, strict=True)]
-        return views.images, truth
+        views = emulate_views(inst.shape, inst.pose, deltas, cfg.image_size, inst.focal_px, inst.distance, noise, rng)
+        truth_rows = [{"azimuth_deg": float(np.degrees(p[0])), "elevation_deg": float(np.degrees(p[1])),
+                       "theta_deg": float(np.degrees(p[2])), "janus": bool(j),
+                       "rotation": pascal_pose_to_rotmat(*p).ravel().tolist()}
+                      for p, j in zip(views.true_poses, views.janus, strict=True)]
+        return views.images, truth_rows
 
     return generate
 
@@ -144,8 +135,6 @@ def _zero123(cfg: Config, base: BaseConfig, ws: Workspace, deltas: np.ndarray):
     from meshpose.backends.zero123 import Zero123OnnxGenerator
 
     if not cfg.model_dir:
-        from stages.base import ConfigError
-
         raise ConfigError("generate.backend = 'zero123_onnx' needs generate.model_dir (an exported model folder; "
                           "see `pipeline export zero123`)")
     generator = Zero123OnnxGenerator(cfg.model_dir, steps=cfg.steps, guidance_scale=cfg.guidance_scale)

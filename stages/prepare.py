@@ -1,6 +1,6 @@
 """Stage `prepare`: the unannotated input images, and their ground truth kept apart.
 
-Source `synthetic` (DESIGN §6): each training image shows a distinct procedural (or mesh-folder) instance at a
+Source `synthetic`: each training image shows a distinct procedural (or mesh-folder) instance at a
 random pose; the test split is made the same way from *other* shapes. Poses go to ``hidden/gt_poses.parquet``,
 the shapes and cameras to ``hidden/`` as well: only the generate emulator and evaluate read them.
 """
@@ -68,7 +68,7 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     started = time.time()
     base, cfg = BaseConfig.from_params(params), Config.from_params(params)
     if cfg.source != "synthetic":
-        from stages.prepare_sources import run_dataset_source
+        from stages.prepare_datasets import run_dataset_source
 
         result = run_dataset_source(cfg, base, ws)
     else:

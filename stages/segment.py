@@ -1,7 +1,9 @@
-"""Stage `segment`: delineate each object and crop it centred on white (DESIGN §1 step 1).
+"""Stage `segment`: delineate each object and crop it centred on white (the paper's first step).
 
-One NPZ per image (image + mask), resumable per image; a bad file or an empty / border-filling mask is
-recorded as rejected with its reason and the run goes on.
+Training and test images alike: one NPZ per image (crop + mask), resumable per image; a bad file or an empty /
+border-filling mask is recorded as rejected with its reason and the run goes on. Each row records the crop's
+camera — the mask's box in the original image's pixels and the similarity original → crop (scale, offset) — so
+evaluate's ``crop=segment`` protocol sees test photos exactly as ``pipeline predict`` sees a user's photo.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ from __future__ import annotations
 import time
 from typing import Any, ClassVar, Literal
 
+import numpy as np
 from pydantic import Field, model_validator
 
 from meshpose.imageio import ImageReadError, read_image_rgb
@@ -38,9 +41,9 @@ class Config(StageConfig):
     SECTION: ClassVar[str] = STAGE
     backend: Literal["threshold", "grabcut", "sam_onnx"] = Field(
         "threshold", description="threshold (white backgrounds), grabcut (OpenCV, from a box) or sam_onnx")
-    test_backend: Literal["threshold", "grabcut", "sam_onnx", "box"] = Field(
-        "box", description="test images: 'box' crops by the known box (object centre and scale known, as the "
-                           "evaluation protocol assumes), or a segmentation backend")
+    test_backend: Literal["threshold", "grabcut", "sam_onnx", "box"] | None = Field(
+        None, description="test images: None = the training backend (what a user's photo gets); 'box' = the "
+                          "box the data set gives (an annotation); or another segmentation backend")
     encoder_path: str | None = Field(None, description="sam_onnx: image encoder .onnx")
     decoder_path: str | None = Field(None, description="sam_onnx: mask decoder .onnx")
     crop_size: int = Field(256, ge=32, description="crop side, pixels")
@@ -65,9 +68,10 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     out = ws.stage_dir(STAGE)
     images_table = ws.stage_dir("prepare") / "images.parquet"
     images = read_rows(images_table, ImageRow)
+    test_backend = cfg.test_backend or cfg.backend
     segmenters = {"train": build_segmenter(cfg.backend, **_options(cfg, cfg.backend))}
-    if cfg.test_backend != "box":
-        segmenters["test"] = build_segmenter(cfg.test_backend, **_options(cfg, cfg.test_backend))
+    if test_backend != "box":
+        segmenters["test"] = build_segmenter(test_backend, **_options(cfg, test_backend))
     cfg_dict = {"base": base.model_dump(), STAGE: cfg.model_dump()}
 
     def compute(row: ImageRow) -> dict:
@@ -76,13 +80,13 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
         except ImageReadError as exc:
             raise ItemRejected(exc.reason) from None
         box = [c * loaded.downscale for c in row.box] if row.box else None
-        if row.split == "test" and cfg.test_backend == "box":
+        if row.split == "test" and test_backend == "box":
             if box is None:
                 raise ItemRejected("test image without a box (test_backend 'box' needs one)")
             mask = _box_mask(loaded.image.shape[:2], box)
             quality = {"area_fraction": float(mask.mean()), "border_contact": 0.0}
-        else:
-            result = segmenters.get(row.split, segmenters["train"])(loaded.image, box)
+        else:  # a test photo is segmented as a user's would be: without the data set's box
+            result = segmenters.get(row.split, segmenters["train"])(loaded.image, None if row.split == "test" else box)
             if result.reject_reason:
                 raise ItemRejected(result.reject_reason)
             mask, quality = result.mask, result.quality
@@ -90,7 +94,8 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
         crop_mask = _crop_mask(mask, transform, cfg.crop_size)
         write_npz(out / "crops" / f"{row.image_id}.npz", {"image": crop, "mask": crop_mask}, CROP_NPZ)
         ys, xs = mask.nonzero()
-        return {"box": [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)],
+        box_read = np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], np.float64)
+        return {"box": (box_read / loaded.downscale).tolist(),  # the file's pixels, like the row's box
                 "scale": float(transform.scale) * loaded.downscale, "offset_u": float(transform.offset_u),
                 "offset_v": float(transform.offset_v), **{k: float(v) for k, v in quality.items()}}
 
@@ -130,8 +135,6 @@ def _options(cfg: Config, backend: str) -> dict:
 
 
 def _box_mask(shape, box):
-    import numpy as np
-
     mask = np.zeros(shape, bool)
     x0, y0, x1, y1 = (int(round(v)) for v in box)
     mask[max(y0, 0):max(y1, 0), max(x0, 0):max(x1, 0)] = True
@@ -140,7 +143,6 @@ def _box_mask(shape, box):
 
 def _crop_mask(mask, transform, size):
     import cv2
-    import numpy as np
 
     warped = cv2.warpAffine(mask.astype(np.uint8) * 255, transform.cv2_matrix(), (size, size),
                             flags=cv2.INTER_LINEAR, borderValue=0)

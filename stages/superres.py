@@ -1,12 +1,11 @@
-"""Stage `superres`: upsample every view set (DESIGN §1 step 3; the paper: 256 → 512 with Real-ESRGAN)."""
+"""Stage `superres`: upsample every view set (the paper: 256 → 512 with Real-ESRGAN)."""
 
 from __future__ import annotations
 
 import time
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar
 
-from pydantic import Field
-
+from meshpose.backends.superres import UpscalerSettings
 from schemas.generate import VIEWS_NPZ, ViewRow
 from schemas.manifest import StageManifest, config_hash
 from schemas.npz import read_npz, write_npz
@@ -28,16 +27,14 @@ from stages.base import (
 STAGE = "superres"
 
 
-class Config(StageConfig):
+class Config(StageConfig, UpscalerSettings):
+    """params.yaml `superres`: the upscaler (meshpose.backends.superres.UpscalerSettings)."""
+
     SECTION: ClassVar[str] = STAGE
-    backend: Literal["lanczos", "esrgan_onnx"] = Field("lanczos", description="upscaler")
-    scale: int = Field(2, ge=1, le=8, description="upsampling factor (1 copies the views through)")
-    model_path: str | None = Field(None, description="esrgan_onnx: the .onnx file")
-    tile_size: int = Field(256, ge=32, description="esrgan_onnx: tile side for large or fixed-size inputs")
 
 
 def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> StageManifest:
-    from meshpose.backends.superres import build_upscaler
+    from meshpose.backends.superres import upscaler_from_settings
 
     started = time.time()
     base, cfg = BaseConfig.from_params(params), Config.from_params(params)
@@ -46,12 +43,10 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     views = read_rows(views_table, ViewRow)
     objects = sorted({v.object_id: v.path for v in views}.items())
     require_usable(STAGE, len(objects), "view sets")
-    if cfg.backend == "esrgan_onnx":
-        if not cfg.model_path:
-            raise ConfigError("superres.backend = 'esrgan_onnx' needs superres.model_path (a Real-ESRGAN .onnx file)")
-        upscale = build_upscaler(cfg.backend, cfg.scale, model_path=cfg.model_path, tile_size=cfg.tile_size)
-    else:  # Lanczos at scale 1 would only copy: skip the resampling
-        upscale = build_upscaler(cfg.backend, cfg.scale) if cfg.scale > 1 else (lambda x: x)
+    try:
+        upscale = upscaler_from_settings(cfg)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     cfg_dict = {"base": base.model_dump(), STAGE: cfg.model_dump()}
     npz_path = lambda item: out / "views" / f"{item[0]}.npz"  # noqa: E731
 

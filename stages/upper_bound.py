@@ -1,51 +1,94 @@
-"""The upper bound of a run (DESIGN §8): the same training code on exact views with their true poses.
+"""Stage `upper_bound`: the same training code on exact views with their true poses, the bound every
+zero-annotation result is reported beside.
 
-Synthetic world only: the emulator with zero noise re-renders every training instance on the true orbit, the views
-go through the same super-resolution, and one neural mesh is trained in the object frame with the true
-rotations. Part of evaluate, the one stage allowed to read ground truth.
+Synthetic sources only (it reads the hidden shapes and poses): the emulator with no noise re-renders every
+training instance segment kept on generate's view grid and at generate's view size, the views go through
+superres's own configured upscaler (read from superres's manifest), and one neural mesh is trained in the object
+frame with the true rotations. Writes a category-model folder like merge's (``schemas.model``, frame 'object'),
+which evaluate scores. On a real-data source there is no hidden shape: the stage writes no model and says so.
 """
 
 from __future__ import annotations
 
+import time
+from typing import Any, ClassVar
+
 import numpy as np
+from pydantic import Field
 
+from meshpose.backends.superres import UpscalerSettings, upscaler_from_settings
 from meshpose.geometry.pose import pascal_pose_to_rotmat
-from meshpose.geometry.views import paper_view_grid_deg
-from schemas.npz import read_npz
-from schemas.parquet import read_rows
-from schemas.prepare import SHAPE_NPZ, GtPoseRow, HiddenInstanceRow
-from schemas.segment import CROP_NPZ, SegmentRow
-from stages.base import Workspace
+from meshpose.inference.model import save_category_model
+from meshpose.model.trainer import TrainConfig, train_with_progress
+from schemas.manifest import StageManifest
+from schemas.model import ENCODER_FILE, MESH_FILE
+from stages.base import (
+    BaseConfig,
+    StageConfig,
+    StageResult,
+    Workspace,
+    finish_stage,
+    require_usable,
+    section_as,
+    set_threads,
+)
+from stages.catalog.configs import stage_config
+from stages.catalog.images import training_segments
+from stages.catalog.truth import HiddenTruth, has_hidden_shapes
+from stages.catalog.views import view_sets
+
+STAGE = "upper_bound"
 
 
-def exact_training_views(ws: Workspace, generate_cfg, superres_cfg, category: str):
-    """Exact emulated views of every usable training instance.
+class Config(StageConfig):
+    SECTION: ClassVar[str] = STAGE
+    enabled: bool = Field(True, description="train the upper bound (synthetic sources; real data has no hidden "
+                                            "shapes and gets none)")
 
-    Returns images (N, S, S, 3) uint8 (after the run's super-resolution) and rotations (N, 3, 3) float32,
-    object frame → camera.
-    """
-    from meshpose.backends.superres import build_upscaler
-    from meshpose.synth import EmulatorNoise, Shape, emulate_views
 
-    hidden = ws.hidden_dir("prepare")
-    gt = {r.image_id: r for r in read_rows(hidden / "gt_poses.parquet", GtPoseRow)}
-    inst = {r.image_id: r for r in read_rows(hidden / "instances.parquet", HiddenInstanceRow)}
-    segments = [r for r in read_rows(ws.stage_dir("segment") / "segments.parquet", SegmentRow)
-                if r.split == "train" and r.status == "ok"]
-    deltas = paper_view_grid_deg(generate_cfg.num_views)
-    upscale = build_upscaler(superres_cfg.backend, superres_cfg.scale) \
-        if superres_cfg.scale > 1 and superres_cfg.backend == "lanczos" else (lambda x: x)
+def exact_views(ws: Workspace, category: str) -> tuple[np.ndarray, np.ndarray]:
+    """Exact emulated views of every training instance segment kept, on generate's grid and at its view size,
+    upscaled like superres did. Returns images (N, S, S, 3) uint8 and rotations (N, 3, 3) float32, object
+    frame → camera."""
+    from meshpose.synth import EmulatorNoise, emulate_views
+
+    sets = view_sets(ws, "generate")
+    size = int(stage_config(ws, "generate")["generate"]["image_size"])
+    upscale = upscaler_from_settings(section_as(stage_config(ws, "superres"), "superres", UpscalerSettings))
+    truth = HiddenTruth(ws)
     images, rotations = [], []
-    for row in segments:
-        g, i = gt[row.image_id], inst[row.image_id]
-        crop_size = read_npz(ws.resolve(row.crop_path), CROP_NPZ)["image"].shape[0]
-        shape = Shape(name=i.shape_id, category=category, **read_npz(hidden / "shapes" / f"{i.shape_id}.npz",
-                                                                     SHAPE_NPZ))
-        focal = i.focal_px * row.crop_scale * generate_cfg.image_size / crop_size
-        pose = np.radians([g.azimuth_deg, g.elevation_deg, g.theta_deg])
-        views = emulate_views(shape, pose, deltas, generate_cfg.image_size, focal, g.distance,
+    for row in training_segments(ws):
+        vs = sets[row.image_id]
+        inst = truth.instance(row, size, category)
+        views = emulate_views(inst.shape, inst.pose, vs.deltas_deg, size, inst.focal_px, inst.distance,
                               EmulatorNoise.exact(), np.random.default_rng(0))
         images.append(upscale(views.images))
-        rotations.append(pascal_pose_to_rotmat(views.true_poses[:, 0], views.true_poses[:, 1],
-                                               views.true_poses[:, 2]))
+        rotations.append(pascal_pose_to_rotmat(*views.true_poses.T))
     return np.concatenate(images), np.concatenate(rotations).astype(np.float32)
+
+
+def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> StageManifest:
+    started = time.time()
+    base, cfg = BaseConfig.from_params(params), Config.from_params(params)
+    train_cfg = section_as(params, "train", TrainConfig)
+    set_threads(base)
+    out = ws.stage_dir(STAGE)
+    out.mkdir(parents=True, exist_ok=True)
+    config = {"base": base.model_dump(), STAGE: cfg.model_dump(), "train": params.get("train", {})}
+    result = StageResult()
+    for stale in (out / ENCODER_FILE, out / MESH_FILE):  # a disabled or real-data run leaves no old model behind
+        stale.unlink(missing_ok=True)
+    if not cfg.enabled or not has_hidden_shapes(ws):
+        result.counts = {"trained": 0}
+        return finish_stage(ws, STAGE, config, result, started)
+    images, rotations = exact_views(ws, base.category)
+    require_usable(STAGE, len(images), "exact views")
+    train_config = train_cfg.for_run(base.seed, base.device)
+    trained = train_with_progress(images, np.zeros(len(images), np.int64), rotations, train_config,
+                                  "train upper bound", num_meshes=1)
+    settings = trained.model_settings(train_config, base.category, "object")
+    clutter = trained.clutter_bank.features.detach().cpu().numpy() if trained.clutter_bank is not None else None
+    result.outputs = save_category_model(out, trained.encoder, settings, trained.vertices, trained.faces,
+                                         trained.features[0].detach().cpu().numpy(), clutter)
+    result.counts = {"trained": 1, "views": int(len(images)), "epochs": train_config.epochs}
+    return finish_stage(ws, STAGE, config, result, started)

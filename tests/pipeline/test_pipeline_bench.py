@@ -8,7 +8,7 @@ import os
 
 import pytest
 
-from pipeline import bench as B
+from pipeline.bench import ablation, accuracy, budgets, chain, report
 
 pytestmark = pytest.mark.slow
 
@@ -36,31 +36,34 @@ def test_bad_options_fail_cleanly(cli, tmp_path):
 
 
 def test_set_overrides_reach_every_variant_and_bad_keys_fail_first(cli, tmp_path):
-    budget = B.with_sets(B.BUDGETS["smoke"], ["train.background_aug=0.5"])
-    assert budget.sets[-1] == "train.background_aug=0.5" and budget.sets[:-1] == B.BUDGETS["smoke"].sets
-    assert B.with_sets(B.BUDGETS["smoke"], None) is B.BUDGETS["smoke"]
+    budget = budgets.with_sets(budgets.BUDGETS["smoke"], ["train.background_aug=0.5"])
+    assert budget.sets[-1] == "train.background_aug=0.5" and budget.sets[:-1] == budgets.BUDGETS["smoke"].sets
+    assert budgets.with_sets(budgets.BUDGETS["smoke"], None) is budgets.BUDGETS["smoke"]
     result = cli("bench", "ablation", "--budget", "smoke", "--set", "train.no_such_key=1", "--out", tmp_path)
     assert result.exit_code == 2 and "no_such_key" in result.output
     assert not (tmp_path / "ablation").exists()  # failed before any variant ran
 
 
-def test_stage_keys_cover_upstream_params_only():
+def test_stage_keys_follow_the_graph():
     from pipeline.params import resolve_params
 
-    a = B.stage_keys(resolve_params("smoke"))
-    b = B.stage_keys(resolve_params("smoke", ["train.epochs=2"]))
-    c = B.stage_keys(resolve_params("smoke", ["prepare.num_test=5"]))
-    assert [s for s in a if a[s] != b[s]] == ["train", "merge", "evaluate"]
+    a = chain.stage_keys(resolve_params("smoke"))
+    b = chain.stage_keys(resolve_params("smoke", ["train.epochs=2"]))
+    c = chain.stage_keys(resolve_params("smoke", ["prepare.num_test=5"]))
+    d = chain.stage_keys(resolve_params("smoke", ["merge.top_k=2"]))
+    # every stage that reads the train section, and what follows them
+    assert [s for s in a if a[s] != b[s]] == ["train", "merge", "upper_bound", "evaluate", "few_shot", "supervised"]
     assert all(a[s] != c[s] for s in a)  # prepare changes everything downstream
+    assert [s for s in a if a[s] != d[s]] == ["merge", "evaluate", "few_shot"]  # not the upper bound
 
 
 def test_data_setting_labels_and_sets(tmp_path):
     folder = tmp_path / "pascal3d" / "car"
     folder.mkdir(parents=True)
-    category, path = B.parse_shape_folder(str(folder))
+    category, path = accuracy.parse_shape_folder(str(folder))
     assert category == "car" and path == str(folder.resolve())
-    assert B.parse_shape_folder(f"bus={folder}")[0] == "bus"
-    s = B.DataSetting("car", "clutter", test_shapes=path)
+    assert accuracy.parse_shape_folder(f"bus={folder}")[0] == "bus"
+    s = accuracy.DataSetting("car", "clutter", test_shapes=path)
     assert s.label == "car-test_pascal3d_car-clutter"
     assert "segment.backend=grabcut" in s.sets() and f'prepare.test_shapes="{path}"' in s.sets()
 
@@ -99,10 +102,13 @@ def test_accuracy_writes_table_1_rows(accuracy_run):
     assert "| setting | method | 1 (zero-annotation) | 2 (few-shot) | 3 (few-shot) |" in md
     assert "| car-white | supervised classifier | – |" in md
     assert _png(out / "accuracy.png")
-    # k = 2 ≤ the 2 training instances: same workspace; k = 3 needs a third instance
+    # each protocol runs in its own variant; k = 3 needs a third training instance
     workspaces = {r["protocol"]: r["workspace"] for r in result["rows"]}
-    assert workspaces["few_shot_2"] == "car-white-zero" and workspaces["few_shot_3"] == "car-white-n3"
+    assert workspaces["few_shot_2"] == "car-white-n2-few_shot2" and workspaces["few_shot_3"] == "car-white-n3-few_shot3"
     assert (out / "accuracy" / "car-white-zero" / "params.yaml").is_file()
+    # the k = 2 variant shares the zero-annotation variant's data: its stages are linked, not recomputed
+    state = json.loads((out / "accuracy" / "car-white-n2-few_shot2" / chain.STATE_FILE).read_text())
+    assert {"prepare", "segment", "generate", "superres"} <= set(state["linked"])
 
 
 def test_accuracy_rerun_reuses_everything(accuracy_run):
@@ -118,7 +124,7 @@ def test_ablation_tables_and_upstream_reuse(cli, tmp_path):
     assert result.exit_code == 0, result.output
     data = json.loads((tmp_path / "ablation.json").read_text())
     za = {(r["variable"], r["value"]) for r in data["rows"] if r["method"] == "ours"}
-    budget = B.BUDGETS["smoke"]
+    budget = budgets.BUDGETS["smoke"]
     assert za == {("views per object", v) for v in budget.view_counts} | \
         {("sigma_azimuth_deg", s) for s in budget.sigma_azimuth_deg} | {("janus_p", p) for p in budget.janus_p}
     ub = {(r["variable"], r["value"]) for r in data["rows"] if r["method"] == "upper_bound"}
@@ -130,7 +136,7 @@ def test_ablation_tables_and_upstream_reuse(cli, tmp_path):
     # a noise variant shares prepare/segment with the others: hard links to the same files, not copies
     suite = tmp_path / "ablation"
     noisy = next(p for p in suite.iterdir() if p.name.endswith("-noub"))
-    state = json.loads((noisy / B.STATE_FILE).read_text())
+    state = json.loads((noisy / chain.STATE_FILE).read_text())
     assert "prepare" in state["linked"] and "train" not in state["linked"]
     donor = next(p for p in suite.iterdir() if p != noisy and (p / "artifacts/prepare/images.parquet").is_file()
                  and os.path.samefile(p / "artifacts/prepare/images.parquet",
@@ -139,7 +145,7 @@ def test_ablation_tables_and_upstream_reuse(cli, tmp_path):
 
 
 def test_rerunning_a_linked_stage_leaves_the_donor_alone(tmp_path):
-    runner = B.ChainRunner(tmp_path, say=lambda s: None)
+    runner = chain.ChainRunner(tmp_path, say=lambda s: None)
     sets = ["prepare.num_train=2", "prepare.num_test=2", "generate.num_views=4"]
     first = runner.run("a", "smoke", sets, stop="segment")
     second = runner.run("b", "smoke", sets, stop="segment")
@@ -158,8 +164,8 @@ def test_speed_suite(cli, tmp_path):
     data = json.loads((tmp_path / "speed.json").read_text())
     r = data["results"]
     p = r["pose_inference"]
-    assert p["fast_s_per_image"]["n"] == B.BUDGETS["smoke"].speed_images * B.BUDGETS["smoke"].speed_repeats
-    assert p["reference_s_per_image"]["n"] == B.BUDGETS["smoke"].speed_images
+    assert p["fast_s_per_image"]["n"] == budgets.BUDGETS["smoke"].speed_images * budgets.BUDGETS["smoke"].speed_repeats
+    assert p["reference_s_per_image"]["n"] == budgets.BUDGETS["smoke"].speed_images
     assert p["speed_ratio"] == pytest.approx(p["reference_s_per_image"]["median"] / p["fast_s_per_image"]["median"])
     assert r["training"]["images_per_s"]["median"] > 0
     assert r["rasterizer"]["images_per_s_median"] > 0
@@ -178,7 +184,7 @@ def test_tables_show_the_mean_over_aligners_beside_the_seed_drawn_one():
               "budget": {"name": "smoke", "description": "test"},
               "machine": {"processor": "x", "cpus": 2, "torch": "2.13.0", "torch_threads": 2, "omp_wait_policy": None},
               "notes": [], "rows": [za, ub]}
-    md = B.ablation_markdown(result)
+    md = ablation.ablation_markdown(result)
     assert "Acc30 mean over aligners" in md
     assert "| 5 | 170.0 | 0.000 | 0.000 | 0.900 | 9.0 | 0.500 | 0.950 | 1.0 |" in md
-    assert B._cell(za).endswith("(0.90)") and "(" not in B._cell(ub)
+    assert report.cell(za).endswith("(0.90)") and "(" not in report.cell(ub)

@@ -26,7 +26,9 @@ def test_dag_prints_the_registry_in_order(cli):
     assert result.exit_code == 0, result.output
     lines = [line for line in result.output.splitlines() if line.strip()]
     assert [line.split()[0] for line in lines] == list(REGISTRY)
-    assert "generate  <- prepare, segment" in result.output
+    assert "generate <- prepare, segment" in " ".join(result.output.split())
+    assert "upper_bound <- prepare, segment, generate, superres" in " ".join(result.output.split())
+    assert [line.split()[0] for line in lines if "optional" in line] == ["few_shot", "supervised"]
 
 
 def test_dag_of_the_fake_registry(cli, fake_registry):

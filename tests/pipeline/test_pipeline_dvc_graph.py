@@ -28,12 +28,14 @@ def test_repo_flavour_lists_the_code_of_each_stage():
     from stages.registry import REGISTRY
 
     stages = build_dvc_yaml("repo")["stages"]
-    assert list(stages) == list(REGISTRY)
-    for name, spec in REGISTRY.items():
-        entry = stages[name]
+    assert list(stages) == [name for name, spec in REGISTRY.items() if not spec.optional]
+    assert "upper_bound" in stages and "few_shot" not in stages
+    for name in stages:
+        spec, entry = REGISTRY[name], stages[name]
         assert entry["cmd"] == f"pipeline stage {name}"
         assert entry["deps"][: len(spec.upstream)] == [f"artifacts/{u}" for u in spec.upstream]
-        for code in (f"stages/{name}.py", "stages/base.py", *spec.code, "schemas"):
+        assert entry["deps"][len(spec.upstream):] == spec.code_files()
+        for code in (f"stages/{name}.py", "stages/base.py", "schemas/io.py"):
             assert code in entry["deps"]
         assert entry["params"][0] == "base" and set(entry["params"]) == set(spec.params) | {"base"}
         assert entry["outs"] == [{f"artifacts/{name}": {"persist": True, "cache": False}}]

@@ -24,9 +24,9 @@ def images(workspace) -> list[Path]:
 
 
 def test_api_exports():
-    from meshpose.model.pose_search import PoseHypothesis as Original
+    from meshpose.inference.predictor import PoseEstimator as Impl
+    from meshpose.inference.search import PoseHypothesis as Original
     from pipeline.api import PoseEstimator, PoseHypothesis
-    from stages.estimator import PoseEstimator as Impl
 
     assert PoseEstimator is Impl and PoseHypothesis is Original
     assert callable(PoseEstimator.load)

@@ -129,7 +129,7 @@ def test_real_registry_workspace_parses_in_dvc(cli, tmp_path):
         dvc_driver.init(ws)
         with Repo(str(ws)) as repo:
             stages = {s.name: s for s in repo.index.stages}
-            assert list(stages) == list(REGISTRY)
+            assert list(stages) == [n for n, spec in REGISTRY.items() if not spec.optional]
             evaluate = stages["evaluate"]
             assert {o.def_path for o in evaluate.outs} >= {"artifacts/evaluate", "artifacts/metrics.json"}
             assert all(o.persist for o in evaluate.outs if o.def_path == "artifacts/evaluate")

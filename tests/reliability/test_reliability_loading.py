@@ -40,7 +40,7 @@ def poisoned_checkpoint(tmp_path):
 
 
 def test_encoder_checkpoint_with_a_pickled_callable_is_refused(poisoned_checkpoint):
-    from stages.checkpoints import load_encoder
+    from meshpose.inference.model import load_encoder
 
     path, marker = poisoned_checkpoint
     with pytest.raises(ArtifactError, match="not a valid encoder checkpoint"):

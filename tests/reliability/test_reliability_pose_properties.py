@@ -1,4 +1,4 @@
-"""Property-based tests of the pose conventions (DESIGN §3): round trips, angle wrapping, the gimbal cases
+"""Property-based tests of the pose conventions (docs/ARCHITECTURE.md): round trips, angle wrapping, the gimbal cases
 el = ±90°. (The Parquet/NPZ codecs have theirs in tests/schemas: test_schemas_npz, test_schemas_rows,
 test_schemas_manifest.)"""
 

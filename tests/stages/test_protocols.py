@@ -1,5 +1,6 @@
-"""stages.protocols: the few-shot rotation composition (checked against the emulator's exact poses), the scale of
-annotated views, the classifier's angle classes, and both protocols end to end on a tiny chain."""
+"""The annotated protocols (stages few_shot and supervised): the few-shot rotation composition (checked against
+the emulator's exact poses), the scale of annotated views, the classifier's angle classes, and both stages end to
+end on a tiny chain."""
 
 from __future__ import annotations
 
@@ -10,14 +11,18 @@ import pytest
 
 from meshpose.geometry.pose import geodesic_distance, pascal_pose_to_rotmat, rot_z, rotmat_to_pascal_pose
 from meshpose.model.camera import VirtualCamera
+from meshpose.model.orbit_calibration import orbit_rotations, view_silhouettes
+from meshpose.model.supervised import AngleBins
+from meshpose.model.visual_hull import known_pose_scale
 from pipeline.params import resolve_params
 from schemas.evaluate import PredictionRow
 from schemas.generate import TrueViewPoseRow
 from schemas.parquet import read_rows
-from stages import protocols as P
 from stages.base import STAGE_NAMES, ConfigError, Workspace
+from stages.catalog.truth import annotations
+from stages.catalog.views import view_sets
+from stages.few_shot import annotated_ids
 from stages.registry import stage_module
-from stages.train import load_view_sets
 
 TINY = ["prepare.num_train=3", "prepare.num_test=3", "prepare.image_size=96", "generate.num_views=8",
         "train.epochs=1", "merge.finetune_epochs=1", "evaluate.refine_steps=2", "evaluate.overlays=0"]
@@ -46,14 +51,15 @@ def noisy_views(tmp_path_factory):
 
 def _protocol_vs_truth(ws) -> np.ndarray:
     """Geodesic angle (°) between each view's protocol rotation and the emulator's true rotation."""
-    object_ids, by_object = load_view_sets(ws, "generate")
-    gt = P.read_annotations(ws, object_ids)
+    sets = view_sets(ws, "generate")
+    gt = annotations(ws, list(sets))
     truth = {(r.object_id, r.view_index): np.reshape(r.rotation, (3, 3))
              for r in read_rows(ws.hidden_dir("generate") / "true_view_poses.parquet", TrueViewPoseRow)}
     errors = []
-    for oid in object_ids:
-        R = P.annotated_view_rotations(gt[oid], by_object[oid])
-        for view, Rm in zip(by_object[oid], R, strict=True):
+    for oid, vs in sets.items():
+        g = gt[oid]
+        R = orbit_rotations(vs.deltas_deg, g.elevation_deg, g.theta_deg, g.azimuth_deg).numpy()
+        for view, Rm in zip(vs.rows, R, strict=True):
             errors.append(np.degrees(geodesic_distance(Rm, truth[(oid, view.view_index)])))
     return np.asarray(errors)
 
@@ -75,16 +81,8 @@ def test_with_noise_they_differ_by_the_noise_only(noisy_views):
 
 def test_rotation_is_the_object_frame_orbit_formula():
     # independent check of the composition: (a₀ + Δaz, e₀ + Δel, θ₀) in the object frame, elevation clipped
-    from schemas.generate import ViewRow
-    from schemas.prepare import GtPoseRow
-
-    gt = GtPoseRow(image_id="train_00000", azimuth_deg=30.0, elevation_deg=20.0, theta_deg=5.0, distance=3.0,
-                   rotation=np.eye(3).ravel().tolist())
-    views = [ViewRow(object_id="train_00000", view_index=i, delta_azimuth_deg=daz, delta_elevation_deg=delv,
-                     nominal_azimuth_deg=daz, nominal_elevation_deg=delv, nominal_theta_deg=0.0,
-                     nominal_rotation=np.eye(3).ravel().tolist(), path="artifacts/generate/views/x.npz")
-             for i, (daz, delv) in enumerate([(0.0, 0.0), (90.0, 15.0), (-180.0, 45.0), (0.0, 75.0)])]
-    R = P.annotated_view_rotations(gt, views)
+    deltas = np.array([(0.0, 0.0), (90.0, 15.0), (-180.0, 45.0), (0.0, 75.0)])
+    R = orbit_rotations(deltas, 20.0, 5.0, 30.0).numpy()
     for Rm, (a, e) in zip(R, [(30, 20), (120, 35), (-150, 65), (30, 89)], strict=True):
         expected = pascal_pose_to_rotmat(np.radians(a), np.radians(e), np.radians(5.0))
         np.testing.assert_allclose(Rm, expected, atol=1e-12)
@@ -95,18 +93,18 @@ def test_rotation_is_the_object_frame_orbit_formula():
 
 def test_annotated_ids_are_nested_and_need_enough_images():
     ids = [f"train_{i:05d}" for i in (3, 0, 2, 1)]
-    assert P.annotated_ids(ids, 2) == ["train_00000", "train_00001"]
-    assert set(P.annotated_ids(ids, 2)) <= set(P.annotated_ids(ids, 3))
+    assert annotated_ids(ids, 2, "few_shot") == ["train_00000", "train_00001"]
+    assert set(annotated_ids(ids, 2, "few_shot")) <= set(annotated_ids(ids, 3, "few_shot"))
     with pytest.raises(ConfigError, match="num_train"):
-        P.annotated_ids(ids, 5)
+        annotated_ids(ids, 5, "few_shot")
 
 
-def test_read_annotations_keeps_only_the_k_rows(exact_views):
+def test_annotations_keep_only_the_k_rows(exact_views):
     ws, _ = exact_views
-    rows = P.read_annotations(ws, ["train_00001"])
+    rows = annotations(ws, ["train_00001"])
     assert list(rows) == ["train_00001"]
     with pytest.raises(ConfigError):
-        P.read_annotations(ws, ["train_09999"])
+        annotations(ws, ["train_09999"])
 
 
 @pytest.mark.parametrize("zoom", [1.0, 1.3])
@@ -120,17 +118,18 @@ def test_known_pose_scale_measures_the_apparent_size(zoom):
     views = emulate_views(make_shape("car", 3), pose, deltas, 64, camera.focal_px * zoom, camera.distance,
                           EmulatorNoise.exact(), np.random.default_rng(0))
     R = pascal_pose_to_rotmat(*views.true_poses.T)
-    s = P.known_pose_scale(views.images, R, camera)
+    masks = view_silhouettes(views.images)
+    s = known_pose_scale(masks, R, 64, camera.focal_px, camera.distance)
     assert s == pytest.approx(zoom, rel=0.15)
-    assert P.known_pose_scale(views.images[:2], R[:2], camera) == 1.0  # too few views to bound the depth
+    assert known_pose_scale(masks[:2], R[:2], 64, camera.focal_px, camera.distance) == 1.0  # too few views
 
 
 def test_angle_bins_round_trip():
-    az = P.AngleBins(24, 0.0, 360.0, circular=True)
+    az = AngleBins(24, 0.0, 360.0, circular=True)
     assert list(az.index(np.array([0.0, 7.4, 7.6, 359.0, -10.0]))) == [0, 0, 1, 0, 23]
     one_hot = np.eye(24)[[0, 5]]
     np.testing.assert_allclose(az.decode(one_hot)[:, 0], [0.0, 75.0], atol=1e-9)
-    el = P.AngleBins(18, -90.0, 90.0)
+    el = AngleBins(18, -90.0, 90.0)
     assert list(el.index(np.array([-90.0, 0.0, 5.0, 95.0]))) == [0, 9, 9, 17]
     np.testing.assert_allclose(el.decode(np.eye(18)[[9]])[:, 0], [5.0])
     # neighbours pull the estimate towards them (sub-bin refinement)
@@ -148,43 +147,53 @@ def test_inplane_augmentation_adds_to_theta_label():
 
 @pytest.fixture(scope="module")
 def tiny_chain(tmp_path_factory):
-    """prepare … train on 3 training images (train lends the unannotated sets' calibration)."""
-    return _chain(tmp_path_factory.mktemp("chain"), TINY, "train")
+    """prepare … superres on 3 training images."""
+    return _chain(tmp_path_factory.mktemp("chain"), TINY, "superres")
+
+
+def _run(ws, stage, sets):
+    params = resolve_params("smoke", TINY + sets)
+    stage_module(stage).run(params, ws)
+    out = ws.stage_dir(stage)
+    return json.loads((out / "metrics.json").read_text()), read_rows(out / "predictions.parquet", PredictionRow)
 
 
 @pytest.mark.parametrize("k,unannotated", [(2, 1), (3, 0)])
 def test_few_shot_end_to_end(tiny_chain, k, unannotated):
-    ws, params = tiny_chain
-    outcome = P.run_few_shot(ws, params, P.FewShotSettings(k=k))
-    m = outcome.metrics
-    assert m.protocol == f"few_shot_{k}" and m.category == "car" and m.count == 3
-    assert 0.0 <= m.acc30 <= 1.0 and 0.0 <= m.median_deg <= 180.0
-    assert outcome.info["annotated"] == k and outcome.info["unannotated"] == unannotated
+    ws, _ = tiny_chain
+    saved, rows = _run(ws, "few_shot", [f"few_shot.k={k}"])
+    m, info = saved["metrics"], saved["info"]
+    assert m["protocol"] == f"few_shot_{k}" and m["category"] == "car" and m["count"] == 3
+    assert 0.0 <= m["acc30"] <= 1.0 and 0.0 <= m["median_deg"] <= 180.0
+    assert info["annotated"] == k and info["unannotated"] == unannotated
     if unannotated:
-        assert outcome.info["anchor_rotation_deg"] < 1e-3  # the anchor keeps the object frame
-    assert all(0.5 < s < 2.5 for s in outcome.info["scales"].values())
-    out = ws.root / "artifacts" / P.PROTOCOLS_DIR / m.protocol
-    saved = json.loads((out / "metrics.json").read_text())
-    assert saved["metrics"]["acc30"] == m.acc30 and saved["settings"]["k"] == k
-    rows = read_rows(out / "predictions.parquet", PredictionRow)
-    assert {r.protocol for r in rows} == {m.protocol} and not any(r.aligner for r in rows)
+        assert info["anchor_rotation_deg"] < 1e-3  # the anchor keeps the object frame
+    assert all(0.5 < s < 2.5 for s in info["scales"].values())
+    assert {r.protocol for r in rows} == {m["protocol"]} and not any(r.aligner for r in rows)
+    from meshpose.inference.model import load_category_model
+
+    assert load_category_model(ws.stage_dir("few_shot")).settings.frame == "object"
 
 
 def test_few_shot_needs_k_training_images(tiny_chain):
-    ws, params = tiny_chain
+    ws, _ = tiny_chain
     with pytest.raises(ConfigError, match="num_train"):
-        P.run_few_shot(ws, params, P.FewShotSettings(k=4), write=False)
+        _run(ws, "few_shot", ["few_shot.k=4"])
 
 
 @pytest.mark.parametrize("data", ["views", "inputs"])
 def test_supervised_end_to_end(tiny_chain, data):
-    ws, params = tiny_chain
-    outcome = P.run_supervised(ws, params, P.SupervisedSettings(k=2, data=data), write=False)
-    m = outcome.metrics
-    assert m.protocol == "supervised_2" and m.count == 3
-    assert outcome.info["images"] == (2 * 8 if data == "views" else 2)
-    assert np.isfinite(outcome.info["final_loss"])
+    ws, _ = tiny_chain
+    saved, rows = _run(ws, "supervised", ["supervised.k=2", f"supervised.data={data}"])
+    m, info = saved["metrics"], saved["info"]
+    assert m["protocol"] == "supervised_2" and m["count"] == 3
+    assert info["images"] == (2 * 8 if data == "views" else 2)
+    assert np.isfinite(info["final_loss"])
     # three hypotheses per image (the top azimuth classes), all proper rotations
-    Rs = np.array([np.reshape(r.rotation, (3, 3)) for r in outcome.rows])
-    assert len(outcome.rows) == 3 * 3
+    Rs = np.array([np.reshape(r.rotation, (3, 3)) for r in rows])
+    assert len(rows) == 3 * 3
     np.testing.assert_allclose(np.linalg.det(Rs), 1.0, atol=1e-6)
+    from meshpose.model.supervised import load_classifier
+
+    model, classes, size = load_classifier(ws.stage_dir("supervised") / "classifier.pt")
+    assert classes.azimuth_bins == 24 and size == 64

@@ -7,7 +7,7 @@ Every source writes the same artifacts as the synthetic one, so the downstream s
   outside the photo) and ``box`` is the object's box in that crop; PASCAL3D+ Image_sets ``train`` → split
   'train', ``val`` → 'test'; KITTI from the split file (or a stable hash of the frame id). Folder: one row per
   image, the image as read (EXIF applied, RGB, huge ones shrunk, ``downscale`` recorded), all 'train'.
-- ``hidden/gt_poses.parquet`` (:class:`GtPoseRow`, DESIGN §3 rotation) for every PASCAL3D+/KITTI object with a
+- ``hidden/gt_poses.parquet`` (:class:`GtPoseRow`, PASCAL3D+ rotation) for every PASCAL3D+/KITTI object with a
   pose (coarse PASCAL3D+ annotations flagged ``coarse``); an empty table for a folder. No ``hidden/shapes`` and
   no ``hidden/instances.parquet`` for real data (stale ones of an earlier synthetic run are removed).
 - Every unreadable image or unusable annotation is recorded in ``rejected`` with its reason; the run goes on.

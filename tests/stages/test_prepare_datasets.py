@@ -15,7 +15,7 @@ from meshpose.geometry.pose import pascal_pose_to_rotmat
 from schemas.parquet import read_rows
 from schemas.prepare import GtPoseRow, ImageRow
 from stages.base import BaseConfig, ConfigError, Workspace
-from stages.prepare_sources import run_dataset_source
+from stages.prepare_datasets import run_dataset_source
 
 _spec = importlib.util.spec_from_file_location(
     "dataset_fixtures", Path(__file__).parents[1] / "meshpose" / "datasets" / "dataset_fixtures.py")
