@@ -20,10 +20,14 @@ stages:
     - meshpose/render/rasterizer.py
     - meshpose/render/shading.py
     - meshpose/synth/__init__.py
+    - meshpose/synth/appearance.py
     - meshpose/synth/emulator.py
     - meshpose/synth/mesh_folder.py
+    - meshpose/synth/photo.py
     - meshpose/synth/scene.py
+    - meshpose/synth/shape_augment.py
     - meshpose/synth/shapes.py
+    - meshpose/synth/world.py
     - schemas/__init__.py
     - schemas/common.py
     - schemas/evaluate.py
@@ -95,10 +99,14 @@ stages:
     - meshpose/render/rasterizer.py
     - meshpose/render/shading.py
     - meshpose/synth/__init__.py
+    - meshpose/synth/appearance.py
     - meshpose/synth/emulator.py
     - meshpose/synth/mesh_folder.py
+    - meshpose/synth/photo.py
     - meshpose/synth/scene.py
+    - meshpose/synth/shape_augment.py
     - meshpose/synth/shapes.py
+    - meshpose/synth/world.py
     - schemas/__init__.py
     - schemas/common.py
     - schemas/evaluate.py

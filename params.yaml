@@ -13,6 +13,14 @@ prepare:
   split: train
   train_shapes: procedural
   test_shapes: procedural
+  validation_shapes: procedural
+  eval_split: test
+  looks: painted
+  photo: rendered
+  shape_width_sigma: 0.08
+  shape_height_sigma: 0.1
+  shape_deform: 0.03
+  test_occlusion: 0
   num_train: 12
   num_test: 40
   image_size: 256
@@ -49,10 +57,17 @@ generate:
   guidance_scale: 3.0
   sigma_azimuth_deg: 10.0
   sigma_elevation_deg: 5.0
-  janus_p: 0.05
+  janus_p: 0.15
+  orbit_tilt_sigma_deg: 10.0
+  scale_drift: 0.05
+  centre_drift: 0.02
+  hallucination_p: 0.3
+  hallucination_min_abs_daz_deg: 120.0
   blur_sigma_px: 0.6
   color_shift: 0.05
   texture_noise: 0.03
+  drift_growth: 1.0
+  detail_loss: 0.5
 superres:
   backend: lanczos
   scale: 1

@@ -182,6 +182,12 @@ def run(
     console.print(f"[green]ran {len(ran)} stage(s): {escape(', '.join(ran))}[/green]")
     for name in ran:
         _print_manifest(name, root)
+    if "evaluate" in ran:
+        from pipeline.inspection import headline_lines
+
+        console.print("\n[bold]how well the estimator did[/bold] (test images; Acc30 = share within 30°)")
+        for line in headline_lines(root):
+            console.print(escape(line))
 
 
 @app.command("stage", short_help="run one stage directly (each DVC stage's cmd)")

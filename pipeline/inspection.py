@@ -352,3 +352,34 @@ def pose_overlay(root: Path, image_id: str, out: Path | None = None) -> Path:
     with atomic_path(out, suffix=".png") as tmp:
         Image.fromarray(drawn).save(tmp, format="PNG")
     return Path(out)
+
+
+def headline_lines(root: Path) -> list[str]:
+    """How well the estimator did, from ``artifacts/metrics.json``: one row per protocol (Acc30 averaged over
+    every aligner image and with the seed-drawn one, Acc10, median) and where the numbers and pictures are."""
+    import json
+
+    from schemas.evaluate import Metrics
+
+    path = Path(root) / "artifacts" / "metrics.json"
+    try:
+        metrics = Metrics.model_validate(json.loads(path.read_text()))
+    except (OSError, ValueError):
+        return []
+
+    def pct(x) -> str:
+        return "–" if x is None else f"{x:.3f}"
+
+    lines = ["| protocol | Acc30 (mean over aligners) | Acc30 (seed's aligner) | Acc30 as is | Acc10 | median |",
+             "|---|---|---|---|---|---|"]
+    for r in metrics.results:
+        over = r.acc30_over_aligners[0] if r.acc30_over_aligners else None
+        seed = r.acc30_seed_aligned if r.acc30_seed_aligned is not None else r.acc30
+        as_is = "aligned" if r.protocol == "zero_annotation" else pct(r.acc30)
+        lines.append(f"| {r.protocol} | {pct(over)} | {pct(seed)} | {as_is} | {pct(r.acc10)} | "
+                     f"{r.median_deg:.1f}° |")
+    if metrics.ratio_to_upper_bound is not None:
+        lines.append(f"zero-annotation / upper bound (mean over aligners): {metrics.ratio_to_upper_bound:.2f}")
+    lines.append(f"numbers: {path}; pictures: {Path(root) / 'artifacts' / 'evaluate'} (errors.png, azimuth.png, "
+                 "overlay_*.png); per-image predictions: artifacts/evaluate/predictions.parquet")
+    return lines

@@ -1,7 +1,10 @@
 """Run sizes: overrides deep-merged over the stage Configs' defaults, ``{section: {key: value}}``.
 
 - ``smoke``: seconds on a laptop CPU; used by the tests and CI.
-- ``default``: the README run (minutes on a CPU).
+- ``default``: the README run (minutes on a CPU), in the hard world (meshpose.synth.world: painted, augmented
+  shapes, rendered photos, the emulator's failure modes).
+- ``clean``: the default sizes in the project's first, easy world: the generator's own colours, no shape
+  augmentation, photos from the emulator's flat renderer, an emulator without tilt, drift or hallucination.
 - ``paper``: the paper's sizes (84 views, 512 px, ResNet-50, 150 instances); meant for a GPU.
 
 Keys must exist in the section's Config (``pipeline run --preset NAME`` fails at start otherwise, listing the
@@ -28,6 +31,15 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "generate": {"image_size": 128},
         "superres": {"scale": 1},
         # 6 CPU epochs: Adam at 5e-4 (not NeMo's 1e-4) converges in that budget (BENCHMARKS.md: acc30 0.90 → 1.00)
+        "train": {"encoder": "resnet_tiny", "epochs": 6, "image_size": 128, "lr": 5e-4},
+        "merge": {"finetune_epochs": 2},
+    },
+    "clean": {
+        "prepare": {"looks": "generator", "photo": "flat", "shape_width_sigma": 0.0, "shape_height_sigma": 0.0,
+                    "shape_deform": 0.0},
+        "generate": {"image_size": 128, "janus_p": 0.05, "orbit_tilt_sigma_deg": 0.0, "scale_drift": 0.0,
+                     "centre_drift": 0.0, "hallucination_p": 0.0, "drift_growth": 0.0, "detail_loss": 0.0},
+        "superres": {"scale": 1},
         "train": {"encoder": "resnet_tiny", "epochs": 6, "image_size": 128, "lr": 5e-4},
         "merge": {"finetune_epochs": 2},
     },

@@ -37,7 +37,11 @@ class ProtocolMetrics(BaseModel):
     acc30_top3: float = Field(description="acc30 of the best of the top-3 hypotheses")
     aligner_image: str | None = Field(default=None, description="zero-annotation: the one annotated image")
     acc30_over_aligners: list[float] | None = Field(
-        default=None, description="diagnostic: [mean, min, max] acc30 over every possible aligner image")
+        default=None, description="[mean, min, max] acc30 over every choice of the aligner image (each aligns the "
+                                  "others by one rotation); the mean is the headline figure")
+    acc30_seed_aligned: float | None = Field(
+        default=None, description="acc30 under the seed-drawn aligner image (the paper's protocol); equals acc30 "
+                                  "for zero_annotation, and puts the upper bound on the same footing")
     acc30_oracle_alignment: float | None = Field(
         default=None, description="diagnostic: acc30 with the least-squares alignment over all images")
 
@@ -49,4 +53,5 @@ class Metrics(BaseModel):
     results: list[ProtocolMetrics]
     seconds_per_image: float = Field(description="pose estimation time per test image (the chosen mode)")
     mode: str = Field(description="'fast' or 'reference'")
-    ratio_to_upper_bound: float | None = Field(default=None, description="zero-annotation acc30 / upper-bound acc30")
+    ratio_to_upper_bound: float | None = Field(default=None, description="zero-annotation / upper-bound acc30, both "
+                                                                         "averaged over every aligner image")

@@ -31,7 +31,7 @@ class TrueViewPoseRow(BaseModel):
     """artifacts/generate/hidden/true_view_poses.parquet (emulator only): the pose a view really shows, in the
     object frame. For measuring the generator's noise; training never reads it."""
 
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
     object_id: ObjectId
     view_index: int
     azimuth_deg: float
@@ -39,6 +39,10 @@ class TrueViewPoseRow(BaseModel):
     theta_deg: float
     rotation: Rotation9
     janus: bool = Field(description="the view shows the object from the opposite side (front/back confusion)")
+    hallucinated: bool = Field(default=False, description="the unseen side was drawn from the prior (another "
+                                                          "instance or the mirrored front)")
+    orbit_tilt_deg: float = Field(default=0.0, description="the view set's orbit tilt: the error of the input "
+                                                           "elevation the generator assumed (degrees)")
 
 
 VIEWS_NPZ = NpzSpec("view set", {

@@ -41,14 +41,15 @@ class GtPoseRow(BaseModel):
 
 class HiddenInstanceRow(BaseModel):
     """Synthetic world only: which hidden 3-D shape an image shows, and the camera that rendered it
-    (artifacts/prepare/hidden/instances.parquet). Read only by the generate emulator and evaluate."""
+    (artifacts/prepare/hidden/instances.parquet). Read only by the generate emulator, upper_bound and evaluate."""
 
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
     image_id: ObjectId
     shape_id: ObjectId
     focal_px: float = Field(gt=0, description="focal length of the rendering camera, pixels")
     principal_u: float = Field(description="principal point column, pixels")
     principal_v: float = Field(description="principal point row, pixels")
+    occluded: float = Field(default=0.0, ge=0, le=1, description="share of the object's pixels under occluders")
 
 
 SHAPE_NPZ = NpzSpec("hidden shape", {

@@ -74,24 +74,43 @@ def estimate_test_set(estimator: PoseEstimator, tests: TestSet, crop: str):
     return hyps, np.stack(crops)
 
 
+def seed_aligner(n: int, seed: int) -> int:
+    """The test image whose annotation aligns the learned frame (the paper's protocol: one, drawn by the seed)."""
+    return int(np.random.default_rng([seed, 11]).integers(n))
+
+
+def _aligned(R: np.ndarray, R_gt: np.ndarray, aligner: int) -> np.ndarray:
+    """(N, k, 3, 3) hypotheses aligned by image ``aligner``'s top-1 (unchanged when it has none)."""
+    if not np.isfinite(R[aligner, 0]).all():
+        return R
+    return R @ alignment_from_one(R[aligner, 0], R_gt[aligner])
+
+
+def alignment_diagnostics(tests: TestSet, hyps, aligner: int) -> dict:
+    """Acc30 over every choice of aligner, under the seed's aligner, and with the least-squares alignment."""
+    R_top1, R_gt = stack_hypotheses(hyps)[:, 0], tests.rotations
+    n = len(R_gt)
+    keep = np.arange(n) != aligner
+    seed_err = rotation_errors_deg(_aligned(R_top1[:, None], R_gt, aligner)[:, 0], R_gt)[keep]
+    finite = np.isfinite(R_top1).all(axis=(1, 2))
+    oracle = rotation_errors_deg(R_top1[finite] @ oracle_alignment(R_top1[finite], R_gt[finite]), R_gt[finite]) \
+        if finite.any() else np.array([180.0])
+    return {"acc30_over_aligners": acc30_over_aligners(R_top1, R_gt),
+            "acc30_seed_aligned": float(np.mean(seed_err < 30)) if keep.any() else 0.0,
+            "acc30_oracle_alignment": float(np.sum(oracle < 30) / n)}
+
+
 def zero_annotation(tests: TestSet, hyps, seed: int):
     """The zero-annotation protocol: the seed's aligner image aligns the frame and is left out; diagnostics of
     the aligner's choice and of the frame's best possible alignment."""
     R = stack_hypotheses(hyps)
-    R_gt = tests.rotations
     n = len(R)
-    aligner = int(np.random.default_rng([seed, 11]).integers(n))
-    if np.isfinite(R[aligner, 0]).all():
-        R = R @ alignment_from_one(R[aligner, 0], R_gt[aligner])
-    metrics, rows, errors = score_protocol(tests.ids, R, R_gt, "zero_annotation", tests.category,
-                                           np.arange(n) != aligner, aligner, _scores(hyps, R.shape[1]))
-    R_top1 = stack_hypotheses(hyps)[:, 0]
-    finite = np.isfinite(R_top1).all(axis=(1, 2))
-    oracle = rotation_errors_deg(R_top1[finite] @ oracle_alignment(R_top1[finite], R_gt[finite]), R_gt[finite]) \
-        if finite.any() else np.array([180.0])
-    metrics = metrics.model_copy(update={
-        "aligner_image": tests.ids[aligner], "acc30_over_aligners": acc30_over_aligners(R_top1, R_gt),
-        "acc30_oracle_alignment": float(np.sum(oracle < 30) / n)})
+    aligner = seed_aligner(n, seed)
+    metrics, rows, errors = score_protocol(tests.ids, _aligned(R, tests.rotations, aligner), tests.rotations,
+                                           "zero_annotation", tests.category, np.arange(n) != aligner, aligner,
+                                           _scores(hyps, R.shape[1]))
+    metrics = metrics.model_copy(update={"aligner_image": tests.ids[aligner],
+                                         **alignment_diagnostics(tests, hyps, aligner)})
     return metrics, rows, errors
 
 
@@ -134,10 +153,13 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
             seconds_per_image = (time.time() - t0) / len(tests)
             metrics, proto_rows, errs = zero_annotation(tests, hyps, base.seed)
             crops_for_pictures = (crops, estimator.camera)
-        else:
+        else:  # in the object frame as it is, and under the same one-image alignments as zero-annotation
             R = stack_hypotheses(hyps)
             metrics, proto_rows, errs = score_protocol(tests.ids, R, tests.rotations, protocol, tests.category,
                                                        scores=_scores(hyps, R.shape[1]))
+            aligner = seed_aligner(len(tests), base.seed)
+            metrics = metrics.model_copy(update={"aligner_image": tests.ids[aligner],
+                                                 **alignment_diagnostics(tests, hyps, aligner)})
             crops_for_pictures = crops_for_pictures or (crops, estimator.camera)
             seconds_per_image = seconds_per_image or (time.time() - t0) / len(tests)
         results.append(metrics)
@@ -157,7 +179,9 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
 
 
 def _ratio(results: list[ProtocolMetrics]) -> float | None:
+    """Zero-annotation over upper bound, like for like: Acc30 averaged over every choice of the aligner image."""
     by = {r.protocol: r for r in results}
-    if "zero_annotation" in by and "upper_bound" in by and by["upper_bound"].acc30 > 0:
-        return by["zero_annotation"].acc30 / by["upper_bound"].acc30
-    return None
+    za, ub = by.get("zero_annotation"), by.get("upper_bound")
+    if za is None or ub is None or not ub.acc30_over_aligners or ub.acc30_over_aligners[0] <= 0:
+        return None
+    return za.acc30_over_aligners[0] / ub.acc30_over_aligners[0]

@@ -14,7 +14,6 @@ from typing import Any, ClassVar, Literal
 import numpy as np
 from pydantic import Field
 
-from meshpose.geometry.pose import pascal_pose_to_rotmat
 from meshpose.geometry.views import nominal_view_rotmat, paper_view_grid_deg
 from schemas.generate import VIEWS_NPZ, TrueViewPoseRow, ViewRow
 from schemas.manifest import StageManifest, config_hash
@@ -48,12 +47,29 @@ class Config(StageConfig):
     model_dir: str | None = Field(None, description="zero123_onnx: the exported model folder")
     steps: int = Field(50, ge=1, description="zero123_onnx: DDIM steps")
     guidance_scale: float = Field(3.0, ge=0, description="zero123_onnx: classifier-free guidance scale")
-    sigma_azimuth_deg: float = Field(10.0, ge=0, description="emulator: azimuth noise std")
-    sigma_elevation_deg: float = Field(5.0, ge=0, description="emulator: elevation noise std")
-    janus_p: float = Field(0.05, ge=0, le=1, description="emulator: front/back flip probability, |Δaz| ≥ 90°")
+    sigma_azimuth_deg: float = Field(10.0, ge=0, description="emulator: azimuth noise std (estimate)")
+    sigma_elevation_deg: float = Field(5.0, ge=0, description="emulator: elevation noise std (estimate)")
+    janus_p: float = Field(0.15, ge=0, le=1, description="emulator: front/back flip probability for |Δaz| ≥ 90° "
+                                                        "(estimate; users report frequent 180° flips on cars)")
+    orbit_tilt_sigma_deg: float = Field(
+        10.0, ge=0, description="emulator: std of the per-instance error of the input elevation Zero-1-to-3 "
+                                "guesses; its views orbit a wrongly tilted axis (estimate; One-2-3-45 added an "
+                                "elevation estimator for it)")
+    scale_drift: float = Field(0.05, ge=0, description="emulator: std of the per-view log zoom (estimate)")
+    centre_drift: float = Field(0.02, ge=0, description="emulator: std of the per-view shift, fraction of the "
+                                                        "view side (estimate)")
+    hallucination_p: float = Field(
+        0.3, ge=0, le=1, description="emulator: probability that a view of the unseen side (|Δaz| ≥ "
+                                     "hallucination_min_abs_daz_deg) shows another instance or the mirrored front "
+                                     "(estimate)")
+    hallucination_min_abs_daz_deg: float = Field(120.0, ge=0, le=180, description="emulator: see hallucination_p")
     blur_sigma_px: float = Field(0.6, ge=0, description="emulator: blur std, pixels")
     color_shift: float = Field(0.05, ge=0, description="emulator: per-view colour gain std")
     texture_noise: float = Field(0.03, ge=0, description="emulator: additive texture noise amplitude")
+    drift_growth: float = Field(1.0, ge=0, description="emulator: colour, texture and blur grow by 1 + this · "
+                                                       "|Δaz|/180° (estimate)")
+    detail_loss: float = Field(0.5, ge=0, description="emulator: far views are down- and up-sampled by 1 + this "
+                                                      "· |Δaz|/180° (estimate)")
 
 
 def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> StageManifest:
@@ -110,20 +126,27 @@ def _emulator(cfg: Config, base: BaseConfig, ws: Workspace, deltas: np.ndarray):
     """The emulator reads the hidden shape and true pose of each object (it plays the diffusion model, which
     'knows' the object from the image): nothing of it reaches the views table."""
     from meshpose.synth import EmulatorNoise, emulate_views
+    from meshpose.synth.world import WorldSettings, prior_shape
 
     truth = HiddenTruth(ws)
-    noise = EmulatorNoise(sigma_azimuth_deg=cfg.sigma_azimuth_deg, sigma_elevation_deg=cfg.sigma_elevation_deg,
-                          janus_p=cfg.janus_p, blur_sigma_px=cfg.blur_sigma_px, color_shift=cfg.color_shift,
-                          texture_noise=cfg.texture_noise)
+    noise = EmulatorNoise(**{name: getattr(cfg, name) for name in EmulatorNoise.__dataclass_fields__
+                             if name in Config.model_fields})
+    # the prior hallucinations draw from: painted procedural instances outside every split (Zero-1-to-3 draws an
+    # unseen side from what it learned of the category)
+    world = WorldSettings()
 
     def generate(row: SegmentRow):
         inst = truth.instance(row, cfg.image_size, base.category)
-        rng = np.random.default_rng([base.seed, _stable_int(row.image_id)])
-        views = emulate_views(inst.shape, inst.pose, deltas, cfg.image_size, inst.focal_px, inst.distance, noise, rng)
+        key = _stable_int(row.image_id)
+        rng = np.random.default_rng([base.seed, key])
+        prior = prior_shape(base.category, key % 10_000, world) if noise.hallucination_p > 0 else None
+        views = emulate_views(inst.shape, inst.pose, deltas, cfg.image_size, inst.focal_px, inst.distance, noise, rng,
+                              prior=prior)
         truth_rows = [{"azimuth_deg": float(np.degrees(p[0])), "elevation_deg": float(np.degrees(p[1])),
-                       "theta_deg": float(np.degrees(p[2])), "janus": bool(j),
-                       "rotation": pascal_pose_to_rotmat(*p).ravel().tolist()}
-                      for p, j in zip(views.true_poses, views.janus, strict=True)]
+                       "theta_deg": float(np.degrees(p[2])), "janus": bool(j), "hallucinated": bool(h),
+                       "orbit_tilt_deg": float(views.orbit_tilt_deg), "rotation": R.ravel().tolist()}
+                      for p, j, h, R in zip(views.true_poses, views.janus, views.hallucinated, views.true_rotations,
+                                            strict=True)]
         return views.images, truth_rows
 
     return generate

@@ -1,8 +1,12 @@
 """Stage `prepare`: the unannotated input images, and their ground truth kept apart.
 
-Source `synthetic`: each training image shows a distinct procedural (or mesh-folder) instance at a
-random pose; the test split is made the same way from *other* shapes. Poses go to ``hidden/gt_poses.parquet``,
-the shapes and cameras to ``hidden/`` as well: only the generate emulator and evaluate read them.
+Source `synthetic` (meshpose.synth.world): each training image shows a distinct instance — a procedural shape or
+a mesh-folder shape, augmented and painted by the category's appearance model — photographed at a random pose by
+the photo renderer (specular light, ground shadow, white or cluttered background, sensor noise, JPEG). The
+evaluation images are made the same way from *other* shapes: the test split's (``test_shapes``) or, with
+``eval_split = validation``, the validation split's (``validation_shapes``), on which settings are chosen before
+the test split reports them. Poses go to ``hidden/gt_poses.parquet``, shapes and cameras to ``hidden/`` as well:
+only the generate emulator, upper_bound and evaluate read them.
 """
 
 from __future__ import annotations
@@ -33,6 +37,25 @@ class Config(StageConfig):
     split: str = Field("train", description="pascal3d/kitti split to read as the training images")
     train_shapes: str = Field("procedural", description="'procedural' or a folder of meshes (.off/.obj/.ply/.glb)")
     test_shapes: str = Field("procedural", description="'procedural' or a folder of meshes; never the train ones")
+    validation_shapes: str = Field("procedural", description="'procedural' or a folder of meshes for the "
+                                                            "validation split; never the train or test ones")
+    eval_split: Literal["test", "validation"] = Field(
+        "test", description="which held-out split the evaluation images come from: choose settings on "
+                            "'validation', report them on 'test'")
+    looks: Literal["painted", "generator"] = Field(
+        "painted", description="'painted': the category's appearance model on every shape (real paint colours, "
+                               "parts from the geometry); 'generator': the source's own colours (the clean world)")
+    photo: Literal["rendered", "flat"] = Field(
+        "rendered", description="'rendered': the photo renderer (Blinn-Phong, shadow, noise, JPEG); 'flat': the "
+                                "emulator's flat renderer (the clean world)")
+    shape_width_sigma: float = Field(0.08, ge=0, description="shape augmentation: std of the log width/length "
+                                                             "ratio per instance (estimate: real cars ±8 %)")
+    shape_height_sigma: float = Field(0.10, ge=0, description="shape augmentation: std of the log height/length "
+                                                              "ratio per instance (estimate: real cars ±10 %)")
+    shape_deform: float = Field(0.03, ge=0, description="shape augmentation: amplitude of each of three smooth "
+                                                        "deformation waves, unit extent (estimate)")
+    test_occlusion: int = Field(0, ge=0, le=3, description="occluders on the evaluation photos: NeMo's level "
+                                                           "L1–L3 (20–40 / 40–60 / 60–80 % of the object); 0 = none")
     num_train: int = Field(12, ge=1, description="unannotated training images (one instance each if procedural)")
     num_test: int = Field(40, ge=0, description="held-out test images")
     image_size: int = Field(256, ge=32, description="rendered photo side, pixels")
@@ -76,68 +99,96 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     return finish_stage(ws, STAGE, {"base": base.model_dump(), STAGE: cfg.model_dump()}, result, started)
 
 
-def _shapes(spec: str, category: str, count: int, seed: int, max_faces: int):
+def _sources(spec: str, category: str, count: int, seed: int, max_faces: int, key: str):
     from meshpose.synth import load_mesh_folder, make_shape
 
     if spec == "procedural":
         return [make_shape(category, seed=seed + i) for i in range(count)]
     folder = Path(spec).expanduser()
     if not folder.is_dir():
-        raise ConfigError(f"prepare.train_shapes/test_shapes = {spec!r}: not a folder of meshes")
+        raise ConfigError(f"prepare.{key} = {spec!r}: not a folder of meshes")
     return load_mesh_folder(folder, category=category, max_faces=max_faces)
 
 
+def world_settings(cfg: Config, occlusion: int = 0):
+    from meshpose.synth.shape_augment import ShapeAugmentation
+    from meshpose.synth.world import WorldSettings
+
+    return WorldSettings(looks=cfg.looks, photo=cfg.photo,
+                         augmentation=ShapeAugmentation(cfg.shape_width_sigma, cfg.shape_height_sigma,
+                                                        cfg.shape_deform), occlusion=occlusion)
+
+
+# (split, seed offset of its procedural shapes, rng stream): the three splits never share a shape
+SPLITS = {"train": (1, 0), "test": (50_001, 1), "validation": (70_001, 2)}
+
+
 def _run_synthetic(cfg: Config, base: BaseConfig, ws: Workspace) -> StageResult:
-    from meshpose.synth import SceneCamera, render_scene, sample_principal
+    from meshpose.synth import SceneCamera, sample_principal
+    from meshpose.synth.world import CLUTTER_SEED, photograph, prior_shape, split_instances
 
     out, hidden = ws.stage_dir(STAGE), ws.hidden_dir(STAGE)
     (out / "images").mkdir(parents=True, exist_ok=True)
     (hidden / "shapes").mkdir(parents=True, exist_ok=True)
+    for stale in (hidden / "shapes").glob("*.npz"):
+        stale.unlink()
     camera = SceneCamera(image_size=cfg.image_size, focal_px=cfg.focal_px * cfg.image_size / 256.0,
                          distance=cfg.distance)
-    # Train and test shapes come from disjoint seed ranges (or different folders).
-    train_shapes = _shapes(cfg.train_shapes, base.category, cfg.num_train, base.seed * 100_003 + 1, cfg.max_faces)
-    test_shapes = _shapes(cfg.test_shapes, base.category, max(cfg.num_test, 1), base.seed * 100_003 + 50_001,
-                          cfg.max_faces)
-    if cfg.train_shapes != "procedural" and cfg.train_shapes == cfg.test_shapes:
-        raise ConfigError("prepare.train_shapes and prepare.test_shapes name the same folder: test shapes must be "
-                          "held out")
+    evaluation = cfg.eval_split
+    folders = {"train": cfg.train_shapes, "test": cfg.test_shapes, "validation": cfg.validation_shapes}
+    used = [f for f in folders.values() if f != "procedural"]
+    if len(used) != len(set(used)):
+        raise ConfigError("prepare.train_shapes, test_shapes and validation_shapes name the same folder: held-out "
+                          "shapes must be held out")
     images, gts, instances = [], [], []
-    for split, shapes, n, el_range, th_range, bg in (
-            ("train", train_shapes, cfg.num_train, cfg.elevation_deg, cfg.theta_deg, cfg.background),
-            ("test", test_shapes, cfg.num_test, cfg.test_elevation_deg, cfg.test_theta_deg, cfg.test_background)):
-        rng = np.random.default_rng([base.seed, 0 if split == "train" else 1])
+    counts: dict[str, int] = {}
+    for split, n, el_range, th_range, bg in (
+            ("train", cfg.num_train, cfg.elevation_deg, cfg.theta_deg, cfg.background),
+            (evaluation, cfg.num_test, cfg.test_elevation_deg, cfg.test_theta_deg, cfg.test_background)):
+        offset, stream = SPLITS[split]
+        world = world_settings(cfg, cfg.test_occlusion if split != "train" else 0)
+        sources = _sources(folders[split], base.category, max(n, 1), base.seed * 100_003 + offset, cfg.max_faces,
+                           f"{split}_shapes")
+        shapes = split_instances(sources, n, base.category, world, (base.seed, stream))
+        others = [prior_shape(base.category, CLUTTER_SEED + k, world) for k in range(3)] if bg == "clutter" else []
+        distinct = len({id(s) for s in shapes})
+        counts[f"{split}_shapes"] = distinct
+        rng = np.random.default_rng([base.seed, stream])
+        table_split = "train" if split == "train" else "test"
+        occluded = []
         for i in range(n):
-            shape = shapes[i % len(shapes)]
-            shape_id = f"{split}_shape_{i % len(shapes):04d}"
-            image_id = f"{split}_{i:05d}"
-            a = np.radians(rng.uniform(*cfg.azimuth_deg))
-            e = np.radians(rng.uniform(*el_range))
-            t = np.radians(rng.uniform(*th_range))
+            shape = shapes[i]
+            shape_id = f"{split}_shape_{i if distinct == n else i % len(sources):04d}"
+            image_id = f"{table_split}_{i:05d}"
+            pose = np.radians([rng.uniform(*cfg.azimuth_deg), rng.uniform(*el_range), rng.uniform(*th_range)])
             principal = sample_principal(camera, rng)
-            image, mask = render_scene(shape, a, e, t, camera, bg, rng, principal=principal)
+            image, mask, covered = photograph(shape, pose, camera, bg, rng, principal, world, others)
+            occluded.append(covered)
             path = out / "images" / f"{image_id}.png"
             _write_png(path, image)
-            box = _mask_box(mask)
-            images.append(ImageRow(image_id=image_id, split=split, path=ws.relative(path), width=image.shape[1],
-                                   height=image.shape[0], category=base.category, source="synthetic",
-                                   box=box if split == "test" else None))
+            images.append(ImageRow(image_id=image_id, split=table_split, path=ws.relative(path),
+                                   width=image.shape[1], height=image.shape[0], category=base.category,
+                                   source="synthetic", box=_mask_box(mask) if table_split == "test" else None))
+            a, e, t = (float(x) for x in pose)
             gts.append(GtPoseRow(image_id=image_id, azimuth_deg=float(np.degrees(a)), elevation_deg=float(
                 np.degrees(e)), theta_deg=float(np.degrees(t)), distance=cfg.distance,
                 rotation=pascal_pose_to_rotmat(a, e, t).ravel().tolist()))
             instances.append(HiddenInstanceRow(image_id=image_id, shape_id=shape_id, focal_px=camera.focal_px,
-                                               principal_u=float(principal[0]), principal_v=float(principal[1])))
+                                               principal_u=float(principal[0]), principal_v=float(principal[1]),
+                                               occluded=covered))
             shape_path = hidden / "shapes" / f"{shape_id}.npz"
             if not shape_path.exists():
                 write_npz(shape_path, {"vertices": shape.vertices, "faces": shape.faces,
                                        "face_colors": shape.face_colors}, SHAPE_NPZ)
+        if split != "train" and occluded and world.occlusion:
+            counts["occluded_percent_mean"] = int(round(100 * float(np.mean(occluded))))
     result = StageResult()
     result.outputs += [out / "images.parquet", hidden / "gt_poses.parquet", hidden / "instances.parquet"]
     write_rows(out / "images.parquet", images, ImageRow)
     write_rows(hidden / "gt_poses.parquet", gts, GtPoseRow)
     write_rows(hidden / "instances.parquet", instances, HiddenInstanceRow)
     result.counts = {"train_images": cfg.num_train, "test_images": cfg.num_test,
-                     "train_shapes": len(train_shapes), "test_shapes": len(test_shapes)}
+                     "evaluation_split_is_validation": int(evaluation == "validation"), **counts}
     return result
 
 

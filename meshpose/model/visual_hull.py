@@ -34,24 +34,26 @@ class VisualHull:
         if m.shape[-1] != self.S:
             m = F.interpolate(m[:, None].float(), size=(self.S, self.S), mode="nearest")[:, 0] > 0.5
         self.masks = m  # (M, S, S) bool
+        self._flat_masks = m.reshape(-1)
         self.low_res = int(low_res)
         self.low = F.adaptive_avg_pool2d(m[:, None].float(), self.low_res)[:, 0] > 0.5  # (M, L, L)
         axis = torch.linspace(-extent, extent, grid, dtype=torch.float64)
         self.voxels = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+        self.voxels32 = self.voxels.to(torch.float32)  # projections in float32: twice as fast, pixels exact enough
 
     def _project(self, R: torch.Tensor, scale: float) -> torch.Tensor:
         """(M, N, 2) pixel coordinates (centres at +0.5) of the voxels, the focal length × ``scale``."""
-        return project_centred_t(self.voxels, R, self.f * scale, self.d, self.S)[0]
+        return project_centred_t(self.voxels32, R.to(torch.float32), self.f * scale, self.d, self.S)[0]
 
     def hull(self, R: torch.Tensor, scale: float, keep_fraction: float) -> tuple[torch.Tensor, torch.Tensor]:
         """(voxels kept (N,) bool, their projections (M, N, 2)) of the robust visual hull."""
         uv = self._project(R, scale)
+        S = self.S
         cols, rows = torch.floor(uv[..., 0]).long(), torch.floor(uv[..., 1]).long()
-        inside_img = (cols >= 0) & (cols < self.S) & (rows >= 0) & (rows < self.S)
-        M = len(R)
-        idx = torch.arange(M)[:, None].expand_as(cols)
-        inside = torch.zeros_like(inside_img)
-        inside[inside_img] = self.masks[idx[inside_img], rows[inside_img], cols[inside_img]]
+        inside_img = (cols >= 0) & (cols < S) & (rows >= 0) & (rows < S)
+        # one gather of clamped indices, then the inside-the-image test: no boolean-indexed temporaries
+        flat = torch.arange(len(R))[:, None] * (S * S) + rows.clamp(0, S - 1) * S + cols.clamp(0, S - 1)
+        inside = self._flat_masks[flat] & inside_img
         return inside.float().mean(0) >= keep_fraction, uv
 
     def consistency(self, R: torch.Tensor, scale: float, keep_fraction: float) -> float:

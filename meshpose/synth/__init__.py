@@ -6,7 +6,7 @@ from meshpose.synth.emulator import (
     apply_appearance_defects,
     emulate_views,
     render_views,
-    sample_view_poses,
+    sample_view_rotations,
 )
 from meshpose.synth.mesh_folder import MESH_SUFFIXES, decimate_by_vertex_clustering, load_mesh_file, load_mesh_folder
 from meshpose.synth.scene import SceneCamera, clutter_background, render_scene, sample_principal
@@ -28,7 +28,7 @@ __all__ = [
     "EmulatorNoise",
     "EmulatedViews",
     "emulate_views",
-    "sample_view_poses",
+    "sample_view_rotations",
     "render_views",
     "apply_appearance_defects",
 ]

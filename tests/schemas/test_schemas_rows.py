@@ -356,7 +356,13 @@ def field_strategy(info: FieldInfo) -> st.SearchStrategy:
         lo = gt + 1 if gt is not None else ge if ge is not None else -(2**63)
         strat = st.integers(lo, 2**63 - 1)
     elif kind == "float":
-        strat = st.floats(min_value=gt, exclude_min=True) if gt is not None else any_float
+        le = next((m.le for m in meta if isinstance(m, annotated_types.Le)), None)
+        if gt is not None:
+            strat = st.floats(min_value=gt, max_value=le, exclude_min=True)
+        elif ge is not None or le is not None:
+            strat = st.floats(min_value=ge, max_value=le, allow_nan=False)
+        else:
+            strat = any_float
     else:
         strat = {"str": texts, "bool": st.booleans(), "object_id": object_ids, "relpath": rel_paths,
                  "literal": st.sampled_from(typing.get_args(ann)) if kind == "literal" else None,

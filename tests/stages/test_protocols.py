@@ -38,9 +38,9 @@ def _chain(root, sets, stop):
 
 @pytest.fixture(scope="module")
 def exact_views(tmp_path_factory):
-    """prepare → generate with the emulator's pose noise off (σ = 0, no Janus flips)."""
+    """prepare → generate with the emulator's pose errors off (σ = 0, no Janus flips, no orbit tilt)."""
     sets = TINY + ["generate.sigma_azimuth_deg=0", "generate.sigma_elevation_deg=0", "generate.janus_p=0",
-                   "generate.num_views=84"]
+                   "generate.orbit_tilt_sigma_deg=0", "generate.num_views=84"]
     return _chain(tmp_path_factory.mktemp("exact"), sets, "generate")
 
 

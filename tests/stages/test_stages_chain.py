@@ -93,11 +93,15 @@ def test_view_sets_match_their_table(chain):
 
 def test_calibration_estimates_the_input_elevation(chain):
     ws, _, _ = chain
+    from schemas.generate import TrueViewPoseRow
     from schemas.prepare import GtPoseRow
 
     calib = {r.object_id: r for r in read_rows(ws.stage_dir("train") / "calibration.parquet", CalibrationRow)}
     gt = {r.image_id: r for r in read_rows(ws.hidden_dir("prepare") / "gt_poses.parquet", GtPoseRow)}
-    errors = [abs(c.elevation_deg - gt[oid].elevation_deg) for oid, c in calib.items()]
+    # the views orbit the elevation the generator assumed: the input's plus the set's orbit tilt
+    tilt = {r.object_id: r.orbit_tilt_deg
+            for r in read_rows(ws.hidden_dir("generate") / "true_view_poses.parquet", TrueViewPoseRow)}
+    errors = [abs(c.elevation_deg - (gt[oid].elevation_deg + tilt[oid])) for oid, c in calib.items()]
     assert calib and max(errors) < 12.0  # smoke sizes: 24 views at 64 px; default sizes do better (BENCHMARKS)
     assert all(c.score >= c.nominal_score for c in calib.values())
 

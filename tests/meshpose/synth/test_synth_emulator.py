@@ -4,10 +4,16 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from meshpose.geometry.pose import geodesic_distance, pascal_pose_to_extrinsics, pascal_pose_to_rotmat, wrap_angle
+from meshpose.geometry.pose import (
+    geodesic_distance,
+    pascal_pose_to_extrinsics,
+    pascal_pose_to_rotmat,
+    rotmat_to_pascal_pose,
+    wrap_angle,
+)
 from meshpose.geometry.views import nominal_view_rotmat, object_to_instance_rotmat, paper_view_grid_deg
 from meshpose.render import render_mesh
-from meshpose.synth.emulator import EmulatorNoise, emulate_views, sample_view_poses
+from meshpose.synth.emulator import EmulatorNoise, emulate_views, sample_view_rotations
 from meshpose.synth.shapes import make_shape
 
 SIZE, FOCAL, DIST = 64, 110.0, 3.0
@@ -31,6 +37,12 @@ def nominal_composed_rotmat(input_pose, deltas_deg):
     """The paper's LookAt pose, mapped to the object frame: nominal(Δaz, Δel) · G(R_input)."""
     G = object_to_instance_rotmat(pascal_pose_to_rotmat(*input_pose))
     return nominal_view_rotmat(np.deg2rad(deltas_deg[:, 0]), np.deg2rad(deltas_deg[:, 1])) @ G
+
+
+def sample_view_poses(input_pose, deltas, noise, rng):
+    """(M, 3) angles (a, e, θ) of the emulator's rotations, and its Janus flags."""
+    R, janus, _ = sample_view_rotations(input_pose, deltas, noise, rng)
+    return np.stack(rotmat_to_pascal_pose(R), -1), janus
 
 
 def emulate_exact(shape, input_pose, deltas=DELTAS, seed=0):
@@ -138,8 +150,8 @@ def test_pose_noise_statistics():
 def test_emulate_views_uses_the_sampled_poses(car):
     noise, deltas = EmulatorNoise(janus_p=0.5), paper_view_grid_deg(24)
     views = emulate_views(car, (0.2, 0.3, 0.0), deltas, SIZE, FOCAL, DIST, noise, np.random.default_rng(11))
-    poses, janus = sample_view_poses((0.2, 0.3, 0.0), deltas, noise, np.random.default_rng(11))
-    np.testing.assert_array_equal(views.true_poses, poses)
+    R, janus, _ = sample_view_rotations((0.2, 0.3, 0.0), deltas, noise, np.random.default_rng(11))
+    np.testing.assert_array_equal(views.true_rotations, R)
     np.testing.assert_array_equal(views.janus, janus)
 
 
