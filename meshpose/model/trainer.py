@@ -284,7 +284,8 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
     if encoder is None:
         encoder = build_encoder(config.encoder, d=config.d, stride=config.resolved_stride(),
                                 weights=config.encoder_weights)
-    encoder = encoder.to(device)
+    # channels-last convolutions are about 20 % faster on the CPU (oneDNN), and no slower on a GPU
+    encoder = encoder.to(device).to(memory_format=torch.channels_last)
     camera = make_camera(config, stride=encoder.stride)
     if bank is None:
         vertices, faces = make_icosphere(config.icosphere_subdivisions, config.icosphere_radius)
@@ -333,7 +334,7 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
                                  config.color_jitter, gen, alpha=alpha, backgrounds=texture)
             ids = mesh_ids_t[idx].to(device)
 
-            feature_map = encoder(x)
+            feature_map = encoder(x.contiguous(memory_format=torch.channels_last))
             uv, _ = camera.project(vertices, R)
             if visible_all is not None:
                 visible = visible_all[idx.to(device)] & camera.inside_image(uv)
