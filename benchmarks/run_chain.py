@@ -41,12 +41,9 @@ def main() -> None:
     print(json.dumps(timings))
     metrics = ws.root / "artifacts" / "metrics.json"
     if "evaluate" in names and metrics.exists():
-        m = json.loads(metrics.read_text())
-        for r in m["results"]:
-            print(f"{r['protocol']:16s} acc30 {r['acc30']:.3f} acc10 {r['acc10']:.3f} median {r['median_deg']:.1f} "
-                  f"top3 {r['acc30_top3']:.3f} aligners {r.get('acc30_over_aligners')} "
-                  f"oracle {r.get('acc30_oracle_alignment')}")
-        print("ratio", m.get("ratio_to_upper_bound"), "s/img", round(m["seconds_per_image"], 3))
+        from pipeline.inspection import headline_lines
+
+        print("\n".join(headline_lines(ws.root)))
 
 
 if __name__ == "__main__":

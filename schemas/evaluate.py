@@ -39,6 +39,9 @@ class ProtocolMetrics(BaseModel):
     acc30_over_aligners: list[float] | None = Field(
         default=None, description="[mean, min, max] acc30 over every choice of the aligner image (each aligns the "
                                   "others by one rotation); the mean is the headline figure")
+    acc30_mean_over_aligners: float | None = Field(
+        default=None, description="the headline: acc30 averaged over every choice of the aligner image (the first "
+                                  "of acc30_over_aligners, as a number for `dvc metrics show`)")
     acc30_seed_aligned: float | None = Field(
         default=None, description="acc30 under the seed-drawn aligner image (the paper's protocol); equals acc30 "
                                   "for zero_annotation, and puts the upper bound on the same footing")
@@ -47,11 +50,22 @@ class ProtocolMetrics(BaseModel):
 
 
 class Metrics(BaseModel):
-    """artifacts/evaluate/metrics.json."""
+    """artifacts/metrics.json: one entry per protocol, so that ``dvc metrics show`` lists their accuracies
+    (``zero_annotation.acc30`` …). Timings live in artifacts/evaluate/run_info.json: this file is reproducible."""
 
-    SCHEMA_VERSION: ClassVar[int] = 1
-    results: list[ProtocolMetrics]
-    seconds_per_image: float = Field(description="pose estimation time per test image (the chosen mode)")
+    SCHEMA_VERSION: ClassVar[int] = 2
+    zero_annotation: ProtocolMetrics | None = None
+    upper_bound: ProtocolMetrics | None = None
     mode: str = Field(description="'fast' or 'reference'")
+    crop: str = Field(default="known", description="'known' or 'segment': how the test photos were cropped")
     ratio_to_upper_bound: float | None = Field(default=None, description="zero-annotation / upper-bound acc30, both "
                                                                          "averaged over every aligner image")
+
+    @property
+    def results(self) -> list[ProtocolMetrics]:
+        """The protocols measured, zero-annotation first."""
+        return [m for m in (self.zero_annotation, self.upper_bound) if m is not None]
+
+    @classmethod
+    def of(cls, results: list[ProtocolMetrics], **fields) -> Metrics:
+        return cls(**{r.protocol: r for r in results}, **fields)

@@ -31,7 +31,16 @@ from schemas.evaluate import Metrics, PredictionRow, ProtocolMetrics
 from schemas.io import atomic_write_text
 from schemas.manifest import StageManifest
 from schemas.parquet import write_rows
-from stages.base import BaseConfig, StageConfig, StageResult, Workspace, finish_stage, require_usable, set_threads
+from stages.base import (
+    BaseConfig,
+    StageConfig,
+    StageResult,
+    Workspace,
+    finish_stage,
+    record_run_info,
+    require_usable,
+    set_threads,
+)
 from stages.catalog.models import model_folder
 from stages.catalog.test_split import TestSet, test_set
 from stages.evaluate_report import write_pictures
@@ -95,7 +104,8 @@ def alignment_diagnostics(tests: TestSet, hyps, aligner: int) -> dict:
     finite = np.isfinite(R_top1).all(axis=(1, 2))
     oracle = rotation_errors_deg(R_top1[finite] @ oracle_alignment(R_top1[finite], R_gt[finite]), R_gt[finite]) \
         if finite.any() else np.array([180.0])
-    return {"acc30_over_aligners": acc30_over_aligners(R_top1, R_gt),
+    over = acc30_over_aligners(R_top1, R_gt)
+    return {"acc30_over_aligners": over, "acc30_mean_over_aligners": over[0],
             "acc30_seed_aligned": float(np.mean(seed_err < 30)) if keep.any() else 0.0,
             "acc30_oracle_alignment": float(np.sum(oracle < 30) / n)}
 
@@ -166,16 +176,17 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
         rows += proto_rows
         errors[protocol] = errs
     write_rows(out / "predictions.parquet", rows, PredictionRow)
-    report = Metrics(results=results, seconds_per_image=seconds_per_image or 0.0, mode=cfg.mode,
-                     ratio_to_upper_bound=_ratio(results))
+    report = Metrics.of(results, mode=cfg.mode, crop=cfg.crop, ratio_to_upper_bound=_ratio(results))
     atomic_write_text(ws.root / "artifacts" / "metrics.json", report.model_dump_json(indent=2))
     if crops_for_pictures is not None:
         write_pictures(ws, out, tests, rows, errors, *crops_for_pictures, cfg.overlays)
     result = StageResult(outputs=[out / "predictions.parquet", ws.root / "artifacts" / "metrics.json"])
     result.counts = {"test_images": len(tests), "segmented": sum(t.segmented for t in tests.images)}
     result.counts |= {f"skipped_{p}": 1 for p in skipped}
-    return finish_stage(ws, STAGE, {"base": base.model_dump(), STAGE: cfg.model_dump()}, result, started,
-                        {"predictions": PredictionRow.SCHEMA_VERSION})
+    manifest = finish_stage(ws, STAGE, {"base": base.model_dump(), STAGE: cfg.model_dump()}, result, started,
+                            {"predictions": PredictionRow.SCHEMA_VERSION, "metrics": Metrics.SCHEMA_VERSION})
+    record_run_info(out, seconds_per_image=round(seconds_per_image or 0.0, 5))
+    return manifest
 
 
 def _ratio(results: list[ProtocolMetrics]) -> float | None:

@@ -118,9 +118,16 @@ def spread(values: list[float]) -> dict[str, float]:
 
 
 def chain_metrics(root: Path) -> dict[str, dict]:
-    """{protocol: its metrics} of a workspace's evaluate run (artifacts/metrics.json)."""
-    data = json.loads((Path(root) / "artifacts" / "metrics.json").read_text())
-    return {r["protocol"]: r | {"seconds_per_image": data.get("seconds_per_image")} for r in data["results"]}
+    """{protocol: its metrics} of a workspace's evaluate run (artifacts/metrics.json), each with evaluate's
+    seconds per image (artifacts/evaluate/run_info.json)."""
+    root = Path(root)
+    data = json.loads((root / "artifacts" / "metrics.json").read_text())
+    try:
+        seconds = json.loads((root / "artifacts" / "evaluate" / "run_info.json").read_text()).get("seconds_per_image")
+    except (OSError, ValueError):
+        seconds = None
+    return {name: value | {"seconds_per_image": seconds} for name, value in data.items()
+            if isinstance(value, dict) and "protocol" in value}
 
 
 def row(base: dict[str, Any], metrics: dict[str, Any] | None, **extra) -> dict[str, Any]:

@@ -151,13 +151,14 @@ def test_manifest_round_trip_random_config(config, tmp_path):
 
 
 def test_metrics_json_round_trip(tmp_path):
-    m = Metrics(results=[ProtocolMetrics(protocol="zero_annotation", category="car", count=40, acc30=0.8,
-                                         acc10=0.5, median_deg=9.5, acc30_top3=0.9),
-                         ProtocolMetrics(protocol="few_shot_7", category="car", count=33, acc30=0.9, acc10=0.6,
-                                         median_deg=7.25, acc30_top3=0.95)],
-                seconds_per_image=0.125, mode="fast")
+    m = Metrics.of([ProtocolMetrics(protocol="zero_annotation", category="car", count=40, acc30=0.8,
+                                    acc10=0.5, median_deg=9.5, acc30_top3=0.9, acc30_mean_over_aligners=0.75),
+                    ProtocolMetrics(protocol="upper_bound", category="car", count=40, acc30=0.9, acc10=0.6,
+                                    median_deg=7.25, acc30_top3=0.95)], mode="fast")
     (tmp_path / "metrics.json").write_text(m.model_dump_json())
     assert Metrics.model_validate_json((tmp_path / "metrics.json").read_text()) == m
+    assert [r.protocol for r in m.results] == ["zero_annotation", "upper_bound"]
+    # keyed by protocol, so that `dvc metrics show` lists zero_annotation.acc30 and friends
+    assert json.loads(m.model_dump_json())["zero_annotation"]["acc30"] == 0.8
     with pytest.raises(ValueError, match="count"):
-        Metrics.model_validate({"results": [{**m.results[0].model_dump(), "count": "many"}],
-                                "seconds_per_image": 0.1, "mode": "fast"})
+        Metrics.model_validate({"zero_annotation": {**m.results[0].model_dump(), "count": "many"}, "mode": "fast"})
