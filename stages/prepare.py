@@ -35,7 +35,8 @@ class Config(StageConfig):
         "synthetic", description="where the images come from")
     root: str | None = Field(None, description="data root for pascal3d / kitti / folder sources")
     split: str = Field("train", description="pascal3d/kitti split to read as the training images")
-    train_shapes: str = Field("procedural", description="'procedural' or a folder of meshes (.off/.obj/.ply/.glb)")
+    train_shapes: str = Field("procedural", description="'procedural', a folder of meshes (.off/.obj/.ply/.glb) or "
+                                                       "a comma-separated list of mesh files and folders")
     test_shapes: str = Field("procedural", description="'procedural' or a folder of meshes; never the train ones")
     validation_shapes: str = Field("procedural", description="'procedural' or a folder of meshes for the "
                                                             "validation split; never the train or test ones")
@@ -100,14 +101,31 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
 
 
 def _sources(spec: str, category: str, count: int, seed: int, max_faces: int, key: str):
+    """A split's source shapes: procedural ones of seeds ``seed + i``, or the meshes of a folder, or of a
+    comma-separated list of mesh files and folders (e.g. some of a category's CAD models)."""
     from meshpose.synth import load_mesh_folder, make_shape
 
     if spec == "procedural":
         return [make_shape(category, seed=seed + i) for i in range(count)]
-    folder = Path(spec).expanduser()
-    if not folder.is_dir():
-        raise ConfigError(f"prepare.{key} = {spec!r}: not a folder of meshes")
-    return load_mesh_folder(folder, category=category, max_faces=max_faces)
+    shapes = []
+    for part in (p.strip() for p in spec.split(",") if p.strip()):
+        path = Path(part).expanduser()
+        if not path.exists():
+            raise ConfigError(f"prepare.{key} = {spec!r}: {path} is neither a folder of meshes nor a mesh file")
+        shapes += load_mesh_folder(path, category=category, max_faces=max_faces)
+    return shapes
+
+
+def _mesh_files(spec: str) -> list[str]:
+    """The mesh files a shape spec names (folders expanded), resolved."""
+    from meshpose.synth import MESH_SUFFIXES
+
+    out = []
+    for part in (p.strip() for p in spec.split(",") if p.strip()):
+        path = Path(part).expanduser().resolve()
+        out += [str(f) for f in sorted(path.iterdir()) if f.suffix.lower() in MESH_SUFFIXES] if path.is_dir() \
+            else [str(path)]
+    return out
 
 
 def world_settings(cfg: Config, occlusion: int = 0):
@@ -136,10 +154,10 @@ def _run_synthetic(cfg: Config, base: BaseConfig, ws: Workspace) -> StageResult:
                          distance=cfg.distance)
     evaluation = cfg.eval_split
     folders = {"train": cfg.train_shapes, "test": cfg.test_shapes, "validation": cfg.validation_shapes}
-    used = [f for f in folders.values() if f != "procedural"]
+    used = [mesh for f in folders.values() if f != "procedural" for mesh in _mesh_files(f)]
     if len(used) != len(set(used)):
-        raise ConfigError("prepare.train_shapes, test_shapes and validation_shapes name the same folder: held-out "
-                          "shapes must be held out")
+        raise ConfigError("prepare.train_shapes, test_shapes and validation_shapes name the same mesh or folder: "
+                          "held-out shapes must be held out")
     images, gts, instances = [], [], []
     counts: dict[str, int] = {}
     for split, n, el_range, th_range, bg in (
