@@ -1,6 +1,7 @@
 """Run sizes: overrides deep-merged over the stage Configs' defaults, ``{section: {key: value}}``.
 
-- ``smoke``: seconds on a laptop CPU; used by the tests and CI.
+- ``smoke``: seconds on a laptop CPU, in the clean world (below), big enough to learn something; used by the
+  tests and CI (their accuracy tests state the level it reaches).
 - ``default``: the README run (minutes on a CPU), in the hard world (meshpose.synth.world: painted, augmented
   shapes, rendered photos, the emulator's failure modes).
 - ``clean``: the default sizes in the project's first, easy world: the generator's own colours, no shape
@@ -16,13 +17,24 @@ from __future__ import annotations
 
 from typing import Any
 
+# The project's first world: the generator's own colours, no shape augmentation, flat photos, an emulator with pose
+# noise, rare flips and mild appearance defects only (no orbit tilt, drift or hallucination).
+CLEAN_WORLD: dict[str, dict[str, Any]] = {
+    "prepare": {"looks": "generator", "photo": "flat", "shape_width_sigma": 0.0, "shape_height_sigma": 0.0,
+                "shape_deform": 0.0},
+    "generate": {"janus_p": 0.05, "orbit_tilt_sigma_deg": 0.0, "scale_drift": 0.0, "centre_drift": 0.0,
+                 "hallucination_p": 0.0, "drift_growth": 0.0, "detail_loss": 0.0},
+}
+
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "smoke": {
-        "prepare": {"num_train": 3, "num_test": 6, "image_size": 128},
-        "generate": {"num_views": 24, "image_size": 64},
+        "prepare": {"num_train": 4, "num_test": 16, "image_size": 128, **CLEAN_WORLD["prepare"]},
+        "generate": {"num_views": 24, "image_size": 64, **CLEAN_WORLD["generate"]},
         "superres": {"scale": 1},
-        "train": {"encoder": "resnet_tiny", "d": 32, "epochs": 1, "image_size": 64, "batch_size": 8,
-                  "icosphere_subdivisions": 2},
+        # a short budget wants a high rate: at 4 epochs lr 2e-3 reaches Acc30 0.81 (upper bound) where 5e-4
+        # reaches 0.63 and NeMo's 1e-4 stays near chance (tests/test_science.py)
+        "train": {"encoder": "resnet_tiny", "d": 32, "epochs": 4, "image_size": 64, "batch_size": 8,
+                  "icosphere_subdivisions": 2, "lr": 2e-3},
         "merge": {"num_rotations": 500, "finetune_epochs": 1},
         "evaluate": {"azimuth_step_deg": 30.0, "elevation_deg": [-30.0, 60.0, 30.0], "theta_deg": [-30.0, 30.0, 30.0],
                      "refine_steps": 5, "overlays": 1},
@@ -35,10 +47,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "merge": {"finetune_epochs": 2},
     },
     "clean": {
-        "prepare": {"looks": "generator", "photo": "flat", "shape_width_sigma": 0.0, "shape_height_sigma": 0.0,
-                    "shape_deform": 0.0},
-        "generate": {"image_size": 128, "janus_p": 0.05, "orbit_tilt_sigma_deg": 0.0, "scale_drift": 0.0,
-                     "centre_drift": 0.0, "hallucination_p": 0.0, "drift_growth": 0.0, "detail_loss": 0.0},
+        "prepare": dict(CLEAN_WORLD["prepare"]),
+        "generate": {"image_size": 128, **CLEAN_WORLD["generate"]},
         "superres": {"scale": 1},
         "train": {"encoder": "resnet_tiny", "epochs": 6, "image_size": 128, "lr": 5e-4},
         "merge": {"finetune_epochs": 2},

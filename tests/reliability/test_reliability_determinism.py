@@ -1,52 +1,50 @@
-"""Same seed and params → identical Parquet/NPZ contents (CPU, deterministic algorithms on); every artifact is
-written atomically (temp file + rename).
+"""Same seed and params → byte-identical artifacts across processes (CPU, deterministic algorithms on); every
+artifact is written atomically (temp file + rename).
 
-Two full smoke chains run in two workspaces of this process. While the first runs, an audit hook records every
-rename: each file a stage leaves under artifacts/ must have arrived by one (a direct write can be seen half done).
+Chain A is the session's smoke chain (tests/conftest.py), run in this process under an audit hook that records
+every rename: each file a stage leaves under artifacts/ must have arrived by one (a direct write can be seen half
+done). Chain B is the same stages in another process. Every file both leave under artifacts/ — tables,
+arrays, checkpoints, manifests with their hashes, metrics.json, pictures — must be the same bytes; timings live
+only in the run_info.json files, which are left out.
 """
 
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
-from pathlib import Path
 
 import pytest
-from reliability_helpers import assert_npz_equal, assert_parquet_equal, run_stages, smoke_params, visible_files
+from reliability_helpers import (
+    assert_npz_equal,
+    assert_parquet_equal,
+    subprocess_env,
+    visible_files,
+)
 
-from stages.base import STAGE_NAMES
-
-_RENAMED: set[str] | None = None
-
-
-def _audit(event: str, args) -> None:
-    if _RENAMED is not None and event == "os.rename":  # os.rename and os.replace
-        _RENAMED.add(str(Path(args[1]).resolve()))
-
-
-sys.addaudithook(_audit)
-
-# The stages' volatile outputs, by design or not yet fixed (see the xfail tests below).
-TIMING_COLUMNS = {"artifacts/train/history.parquet": ("seconds", "images_per_second")}
-# evaluate draws its PNGs straight to their final names (matplotlib savefig, cv2.imwrite)
-KNOWN_NON_ATOMIC = ("artifacts/evaluate/errors.png", "artifacts/evaluate/azimuth.png", "artifacts/evaluate/overlay_")
+CHAIN_B = """
+import sys
+from pathlib import Path
+from pipeline.params import resolve_params
+from stages.base import STAGE_NAMES, Workspace
+from stages.registry import stage_module
+params, ws = resolve_params("smoke"), Workspace(Path(sys.argv[1]))
+for name in STAGE_NAMES:
+    stage_module(name).run(params, ws)
+"""
 
 
 @pytest.fixture(scope="module")
-def chains(tmp_path_factory):
-    global _RENAMED
-    params = smoke_params()
-    a, b = tmp_path_factory.mktemp("chain_a"), tmp_path_factory.mktemp("chain_b")
-    _RENAMED = set()
-    try:
-        run_stages(params, a, *STAGE_NAMES)
-        renamed = set(_RENAMED)
-    finally:
-        _RENAMED = None
-    run_stages(params, b, *STAGE_NAMES)
+def chains(smoke_chain, tmp_path_factory):
+    """Chain A: the session's smoke chain (this process); chain B: the same stages in another process (one
+    process for the chain: `pipeline run`'s DVC path, a process per stage, is tested in tests/pipeline)."""
+    a, b = smoke_chain.root, tmp_path_factory.mktemp("chain_b")
+    done = subprocess.run([sys.executable, "-c", CHAIN_B, str(b)], env=subprocess_env(), capture_output=True,
+                          text=True, timeout=600)
+    assert done.returncode == 0, done.stdout + done.stderr
     files = visible_files(a / "artifacts")
     assert files == visible_files(b / "artifacts"), "the two runs wrote different sets of files"
-    return a / "artifacts", b / "artifacts", files, renamed
+    return a / "artifacts", b / "artifacts", files, smoke_chain.renamed
 
 
 def _of(files, *suffixes):
@@ -58,10 +56,8 @@ def test_parquet_tables_are_identical(chains):
     tables = _of(files, ".parquet")
     assert len(tables) >= 10
     for rel in tables:
-        key = f"artifacts/{rel.as_posix()}"
-        assert_parquet_equal(a / rel, b / rel, ignore_columns=TIMING_COLUMNS.get(key, ()))
-        if key not in TIMING_COLUMNS:
-            assert (a / rel).read_bytes() == (b / rel).read_bytes(), f"{rel}: same table, different bytes"
+        assert_parquet_equal(a / rel, b / rel)
+        assert (a / rel).read_bytes() == (b / rel).read_bytes(), f"{rel}: same table, different bytes"
 
 
 def test_npz_arrays_and_bytes_are_identical(chains):
@@ -87,28 +83,15 @@ def test_checkpoints_hold_identical_tensors(chains):
             assert torch.equal(x["state_dict"][k], y["state_dict"][k]), f"{rel}: {k} differs"
 
 
-def _without_timing(value):
-    if isinstance(value, dict):
-        return {k: _without_timing(v) for k, v in value.items() if k not in ("seconds", "seconds_per_image")}
-    if isinstance(value, list):
-        return [_without_timing(v) for v in value]
-    return value
-
-
-def test_manifests_pictures_and_reports_are_identical(chains):
-    """Manifests match except the hashes of the volatile files above; PNG/CSV byte for byte."""
+def test_every_file_is_the_same_bytes_manifests_and_metrics_included(chains):
+    """Nothing volatile is left outside run_info.json: manifests (with every input and output hash, the
+    checkpoints' and metrics.json's included), metrics.json, pictures and tables, byte for byte."""
     a, b, files, _ = chains
-    volatile = {f"artifacts/{k}" for k in ("train/encoder.pt", "merge/encoder.pt", "metrics.json")}
-    volatile |= set(TIMING_COLUMNS)
+    assert any(f.name == "metrics.json" for f in files) and any(f.suffix == ".pt" for f in files)
+    different = [str(rel) for rel in files if (a / rel).read_bytes() != (b / rel).read_bytes()]
+    assert different == []
     for rel in _of(files, ".json"):
-        x, y = (_without_timing(json.loads((root / rel).read_text())) for root in (a, b))
-        if rel.name == "manifest.json":
-            for m in (x, y):
-                for side in ("inputs", "outputs"):
-                    m[side] = {k: v for k, v in m[side].items() if k not in volatile}
-        assert x == y, rel
-    for rel in _of(files, ".png", ".csv"):
-        assert (a / rel).read_bytes() == (b / rel).read_bytes(), rel
+        assert json.loads((a / rel).read_text()) == json.loads((b / rel).read_text()), rel
 
 
 def test_manifest_hashes_match_the_files(chains):
@@ -133,19 +116,5 @@ def _not_renamed(chains) -> list[str]:
 
 
 def test_artifacts_are_written_by_rename(chains):
-    offenders = [p for p in _not_renamed(chains) if not p.startswith(KNOWN_NON_ATOMIC)]
+    offenders = _not_renamed(chains)
     assert offenders == [], f"written in place, not temp file + rename: {offenders}"
-
-
-def test_evaluate_pictures_are_written_by_rename_too(chains):
-    assert _not_renamed(chains) == []
-
-
-def test_training_history_is_reproducible(chains):
-    a, b, _, _ = chains
-    assert (a / "train/history.parquet").read_bytes() == (b / "train/history.parquet").read_bytes()
-
-
-def test_checkpoint_bytes_are_reproducible(chains):
-    a, b, _, _ = chains
-    assert (a / "train/encoder.pt").read_bytes() == (b / "train/encoder.pt").read_bytes()

@@ -3,13 +3,10 @@
 from __future__ import annotations
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from pipeline.params import resolve_params
 from schemas.evaluate import Metrics, PredictionRow
 from schemas.generate import VIEWS_NPZ, ViewRow
 from schemas.merge import CATEGORY_MESH_NPZ, AlignmentRow
@@ -17,38 +14,12 @@ from schemas.npz import read_npz
 from schemas.parquet import read_rows
 from schemas.segment import SegmentRow
 from schemas.train import CalibrationRow
-from stages.base import STAGE_NAMES, Workspace
-from stages.registry import stage_module
-
-_OPENED: list[str] | None = None
-
-
-def _audit(event: str, args) -> None:
-    if _OPENED is not None and event == "open" and isinstance(args[0], (str, bytes, Path)):
-        _OPENED.append(str(args[0]))
-
-
-sys.addaudithook(_audit)
-
-
-def _run_recording_opens(name: str, params, ws) -> list[str]:
-    global _OPENED
-    _OPENED = []
-    try:
-        stage_module(name).run(params, ws)
-        return list(_OPENED)
-    finally:
-        _OPENED = None
+from stages.base import STAGE_NAMES
 
 
 @pytest.fixture(scope="session")
-def chain(tmp_path_factory):
-    params = resolve_params("smoke")
-    ws = Workspace(tmp_path_factory.mktemp("chain"))
-    opened = {}
-    for name in STAGE_NAMES:
-        opened[name] = _run_recording_opens(name, params, ws)
-    return ws, params, opened
+def chain(smoke_chain):
+    return smoke_chain.ws, smoke_chain.params, smoke_chain.opened
 
 
 @pytest.mark.parametrize("stage", ["train", "merge"])
