@@ -74,7 +74,7 @@ def _command(suite: str, options: list[tuple[str, Any]]) -> str:
 
 def _finish(result: dict[str, Any], out: Path, suite: str) -> None:
     console.print(f"[green]wrote {escape(str(out / suite))}.json, .md, .png[/green] ({result['seconds'] / 60:.1f} min)")
-    errors = [r for r in result.get("rows", []) if "error" in r]
+    errors = [r for r in result.get("rows", result.get("runs", [])) if "error" in r]
     if errors:
         console.print(f"[red]{len(errors)} row(s) failed; see the JSON[/red]")
         raise typer.Exit(1)
@@ -181,3 +181,44 @@ def speed(
     command = _command("speed", [("--budget", budget), ("--model", model)])
     result = run_speed(b, o, model, fresh=fresh, say=_say, command=command)
     _finish(result, o, "speed")
+
+
+@app.command(short_help="the method against its upper bound, one lever per row, validation and test, seeds")
+def levers(
+    budget: BudgetOpt = "run",
+    worlds: Annotated[str, typer.Option(metavar="LIST", help="hard, clean, cad (comma-separated)")] = "hard,clean",
+    splits: Annotated[str, typer.Option(metavar="LIST", help="validation, test (comma-separated)")]
+    = "validation,test",
+    seeds: Annotated[str | None, typer.Option(metavar="LIST", help="base.seed values, comma-separated (default: "
+                                                                   "the budget's; 'run': 0,1,2)")] = None,
+    rows: Annotated[str | None, typer.Option(metavar="LIST", help="row names to run (default: all), "
+                                                                  "comma-separated")] = None,
+    cad: Annotated[Path | None, typer.Option(metavar="DIR", file_okay=False,
+                                             help="with --worlds cad: a folder of one category's CAD meshes "
+                                                  "(its last mesh tests, the others train)")] = None,
+    sets: SetOpt = None,
+    out: OutOpt = None,
+    fresh: FreshOpt = False,
+    workspace: WorkspaceOpt = Path("."),
+) -> None:
+    """One row per lever (the paper's method first, then one lever added per row), each on the validation and the
+    test split over several seeds, zero-annotation beside its upper bound, in each world asked for."""
+    from pipeline.bench.levers import ROWS, WORLDS, run_levers, world_sets
+
+    b = with_sets(get_budget(budget), sets)
+    chosen_worlds = _split_list(worlds, WORLDS, "--worlds")
+    chosen_splits = _split_list(splits, ("validation", "test"), "--splits")
+    try:
+        seed_list = [int(x) for x in _split_list(seeds, None, "--seeds")] if seeds else list(b.seeds)
+    except ValueError:
+        raise ConfigError(f"--seeds {seeds!r}: expected integers, e.g. 0,1,2") from None
+    names = [r.name for r in ROWS]
+    picked = _split_list(rows, names, "--rows") if rows else names
+    for world in chosen_worlds:
+        world_sets(world, str(cad) if cad else None)  # a bad --cad fails before any run
+    o = _out(out, workspace)
+    command = _command("levers", [("--budget", budget), ("--worlds", worlds), ("--splits", splits),
+                                  ("--seeds", seeds), ("--rows", rows), ("--cad", cad), ("--set", sets or [])])
+    result = run_levers(b, o, tuple(r for r in ROWS if r.name in picked), chosen_worlds, chosen_splits, seed_list,
+                        str(cad) if cad else None, fresh=fresh, say=_say, command=command)
+    _finish(result, o, "levers")

@@ -52,10 +52,10 @@ def world_sets(world: str, cad: str | None = None) -> list[str]:
     if world == "hard":
         return []
     if world == "clean":
-        from pipeline.presets import PRESETS
+        from pipeline.presets import CLEAN_WORLD
 
-        return [f"{section}.{key}={_yaml(value)}" for section, values in PRESETS["clean"].items()
-                for key, value in values.items() if section in ("prepare", "generate")]
+        return [f"{section}.{key}={_yaml(value)}" for section, values in CLEAN_WORLD.items()
+                for key, value in values.items()]
     if world == "cad":
         from meshpose.synth import MESH_SUFFIXES
         from stages.base import ConfigError
@@ -158,7 +158,8 @@ def levers_markdown(result: dict[str, Any]) -> str:
               "poses) is scored as it is and under the same alignments.", ""]
     descriptions = {r["name"]: r["description"] for r in result["rows"]}
     lines += ["| world | row | split | ZA Acc30 mean over aligners | ZA Acc30 seed's aligner | ZA Acc10 | ZA median ° "
-              "| UB Acc30 as is | UB Acc30 mean over aligners | UB median ° |", "|---|---|---|---|---|---|---|---|---|---|"]
+              "| UB Acc30 as is | UB Acc30 mean over aligners | UB median ° |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     for c in result["cells"]:
         lines.append(f"| {c['world']} | {c['row']} | {c['split']} | {_pm(c.get('za_acc30_aligners'))} | "
                      f"{_pm(c.get('za_acc30_seed'))} | {_pm(c.get('za_acc10'))} | {_pm(c.get('za_median'), 1)} | "
