@@ -25,38 +25,12 @@ PARAMS_FILE = "params.yaml"
 
 __all__ = ["PARAMS_FILE", "defaults", "parse_set", "apply_overrides", "apply_sets", "validate", "resolve_params",
            "known_structure", "merge_sets", "load_params", "dump_params", "write_params", "read_header",
-           "diff_params", "missing_configs"]
+           "diff_params"]
 
 
-def missing_configs() -> dict[str, str]:
-    """{section: why} for every params section whose Config cannot be imported yet."""
-    missing = {}
-    for section in sections():
-        try:
-            config_class(section)
-        except (ImportError, AttributeError, LookupError) as exc:
-            missing[section] = f"{type(exc).__name__}: {exc}"
-    return missing
-
-
-def _config_or_none(section: str, strict: bool):
-    try:
-        return config_class(section)
-    except (ImportError, AttributeError, LookupError) as exc:
-        if strict:
-            raise ConfigError(f"params section '{section}': its Config is not available ({exc})") from None
-        return None
-
-
-def defaults(strict: bool = True) -> dict[str, dict[str, Any]]:
-    """Every section's defaults from its Config (``Config().model_dump(mode='json')``), in registry order.
-
-    With ``strict=False`` a section whose stage module does not exist yet is an empty dict."""
-    out: dict[str, dict[str, Any]] = {}
-    for section in sections():
-        cfg = _config_or_none(section, strict)
-        out[section] = _config_defaults(section, cfg) if cfg is not None else {}
-    return out
+def defaults() -> dict[str, dict[str, Any]]:
+    """Every section's defaults from its Config (``Config().model_dump(mode='json')``), in registry order."""
+    return {section: _config_defaults(section, config_class(section)) for section in sections()}
 
 
 def _config_defaults(section: str, cfg) -> dict[str, Any]:
@@ -84,8 +58,8 @@ def parse_set(item: str) -> tuple[list[str], Any]:
 
 
 def _set_path(params: dict, keys: list[str], value: Any, origin: str, known: dict) -> None:
-    """Set ``params[k0][k1]... = value``, checking each key against ``known`` (the defaults' structure; a
-    section mapped to None, i.e. whose Config is missing, and an empty mapping accept any key below them)."""
+    """Set ``params[k0][k1]... = value``, checking each key against ``known`` (the defaults' structure; an
+    empty mapping, i.e. a free-form dict field, accepts any key below it)."""
     section = keys[0]
     if section not in known:
         raise ConfigError(f"{origin}: unknown section '{section}'; valid sections: {', '.join(known)}")
@@ -112,13 +86,9 @@ def _set_path(params: dict, keys: list[str], value: Any, origin: str, known: dic
             node = node[key]
 
 
-def known_structure(strict: bool = True) -> dict[str, dict | None]:
-    """{section: its defaults} for checking override keys; None for a section whose Config is missing."""
-    out: dict[str, dict | None] = {}
-    for section in sections():
-        cfg = _config_or_none(section, strict)
-        out[section] = _config_defaults(section, cfg) if cfg is not None else None
-    return out
+def known_structure() -> dict[str, dict]:
+    """{section: its defaults} for checking override keys."""
+    return defaults()
 
 
 def _flatten(tree: dict, prefix: tuple[str, ...] = ()) -> list[tuple[list[str], Any]]:
@@ -154,7 +124,7 @@ def apply_sets(params: dict, sets: list[str] | tuple[str, ...], known: dict | No
     return out
 
 
-def validate(params: dict, strict: bool = True) -> dict[str, dict[str, Any]]:
+def validate(params: dict) -> dict[str, dict[str, Any]]:
     """Validate every section through its Config; return the normalised params (all sections, defaults filled,
     registry order). A wrong type fails with the key, the value and what is allowed."""
     if not isinstance(params, dict):
@@ -168,24 +138,22 @@ def validate(params: dict, strict: bool = True) -> dict[str, dict[str, Any]]:
         value = params.get(section) or {}
         if not isinstance(value, dict):
             raise ConfigError(f"params section '{section}' must be a mapping, got {value!r}")
-        cfg = _config_or_none(section, strict)
-        out[section] = cfg.from_params({section: value}).model_dump(mode="json") if cfg is not None \
-            else copy.deepcopy(value)
+        out[section] = config_class(section).from_params({section: value}).model_dump(mode="json")
     return out
 
 
-def resolve_params(preset: str | None = DEFAULT_PRESET, sets: list[str] | tuple[str, ...] = (),
-                   strict: bool = True) -> dict[str, dict[str, Any]]:
+def resolve_params(preset: str | None = DEFAULT_PRESET, sets: list[str] | tuple[str, ...] = ()
+                   ) -> dict[str, dict[str, Any]]:
     """Config defaults ← ``PRESETS[preset]`` ← ``--set`` items, validated."""
     preset = preset or DEFAULT_PRESET
     presets = get_presets()
     if preset not in presets:
         raise ConfigError(f"unknown preset '{preset}'; presets: {', '.join(presets)}")
-    known = known_structure(strict=strict)
-    base = {section: copy.deepcopy(value) if value is not None else {} for section, value in known.items()}
+    known = known_structure()
+    base = copy.deepcopy(known)
     params = apply_overrides(base, presets[preset], f"preset '{preset}'", known=known)
     params = apply_sets(params, sets, known=known)
-    return validate(params, strict=strict)
+    return validate(params)
 
 
 # ---------------------------------------------------------------------------------------------- the file

@@ -10,7 +10,6 @@
 
 Keys must exist in the section's Config (``pipeline run --preset NAME`` fails at start otherwise, listing the
 valid keys). A section left empty keeps the Config's defaults. Nested Config fields are nested dicts.
-The stage engineers fill the sizes; the sections below are placeholders until each stage's Config exists.
 """
 
 from __future__ import annotations

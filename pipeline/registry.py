@@ -76,17 +76,19 @@ def sections() -> list[str]:
 def config_class(section: str):
     """The pydantic Config of a params section (``base`` → stages.base.BaseConfig, else the stage's Config).
 
-    Raises ImportError/AttributeError when the stage module (or its Config) does not exist yet."""
-    if section == "base":
-        from stages.base import BaseConfig
+    Raises ConfigError for a section that is no stage, or whose Config declares another SECTION (its params
+    would be read from the wrong place)."""
+    from stages.base import BaseConfig, ConfigError
 
+    if section == "base":
         return BaseConfig
     registry = get_registry()
     if section not in registry:
-        raise LookupError(f"params section '{section}' is not a stage name; stages: {', '.join(registry)}")
+        raise ConfigError(f"params section '{section}' is not a stage name; stages: {', '.join(registry)}")
     config = registry[section].module.Config
     if getattr(config, "SECTION", section) != section:
-        raise LookupError(f"stages.{section}.Config.SECTION is {config.SECTION!r}, expected {section!r}")
+        raise ConfigError(f"stages.{section}.Config.SECTION is {config.SECTION!r}, expected {section!r}: its "
+                          "params would be read from another section")
     return config
 
 

@@ -79,23 +79,28 @@ def test_committed_params_yaml_has_exactly_the_registry_sections():
 def test_committed_params_yaml_is_the_default_preset():
     from pipeline import params as P
 
-    missing = P.missing_configs()
-    if missing:
-        pytest.skip(f"stage modules missing ({', '.join(sorted(missing))}): params.yaml can only be partial; "
-                    "regenerate with `pipeline params --preset default --write` once they exist")
     committed = P.load_params(REPO / "params.yaml")
     assert committed == P.resolve_params("default"), \
         "params.yaml differs from the `default` preset: `pipeline params --preset default --write`"
 
 
 def test_each_stage_config_has_its_section_name():
-    from pipeline.params import missing_configs
     from pipeline.registry import config_class
     from stages.registry import REGISTRY
 
-    missing = missing_configs()
     for name in REGISTRY:
-        if name not in missing:
-            assert config_class(name).SECTION == name
-    if missing:
-        pytest.skip(f"stage modules missing: {', '.join(sorted(missing))}")
+        assert config_class(name).SECTION == name
+
+
+def test_a_config_whose_section_is_misnamed_is_a_config_error(monkeypatch):
+    """A stage whose Config declares another SECTION would read another stage's params: resolving fails loudly."""
+    from pipeline import params as P
+    from pipeline.registry import config_class
+    from stages.base import ConfigError
+
+    config = config_class("merge")
+    monkeypatch.setattr(config, "SECTION", "merged")
+    with pytest.raises(ConfigError, match="SECTION is 'merged', expected 'merge'"):
+        P.resolve_params("smoke")
+    with pytest.raises(ConfigError, match="not a stage name"):
+        config_class("mergeing")

@@ -123,10 +123,7 @@ def test_diff_params(P):
 def test_every_real_preset_resolves():
     from pipeline import params
     from pipeline.presets import PRESETS
+    from pipeline.registry import sections
 
-    missing = params.missing_configs()
     for name in PRESETS:
-        resolved = params.resolve_params(name, strict=not missing)
-        assert list(resolved) == __import__("pipeline.registry", fromlist=["sections"]).sections()
-    if missing:
-        pytest.skip(f"presets checked only loosely: stage Configs missing for {sorted(missing)}")
+        assert list(params.resolve_params(name)) == sections()
