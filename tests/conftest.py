@@ -9,6 +9,8 @@ from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
 
+import pipeline  # noqa: E402, F401  (its environment — OMP, DVC, malloc — for every subprocess a test starts)
+
 # Audit hook of the smoke chain: which files each stage opened and which it renamed into place.
 _AUDIT: dict | None = None
 
@@ -23,6 +25,29 @@ def _audit(event: str, args) -> None:
 
 
 sys.addaudithook(_audit)
+
+# CI sets MESHPOSE_REQUIRE_ALL=1: there every optional piece (the export extra, the CAD models beside the checkout)
+# is present, so a skip means a test silently stopped guarding anything, and it fails instead.
+_REQUIRE_ALL = os.environ.get("MESHPOSE_REQUIRE_ALL") == "1"
+
+
+def _fail_skip(report) -> None:
+    if _REQUIRE_ALL and report.skipped and not hasattr(report, "wasxfail"):
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        report.outcome = "failed"
+        report.longrepr = f"skipped with MESHPOSE_REQUIRE_ALL=1 ({reason})"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    _fail_skip(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield
+    _fail_skip(outcome.get_result())
 
 
 @dataclass
