@@ -72,6 +72,22 @@ def guarded(fn):
 def main(debug: Annotated[bool, typer.Option("--debug", help="show tracebacks of errors")] = False) -> None:
     if debug:
         os.environ[ENV_DEBUG] = "1"  # inherited by the `pipeline stage` commands DVC runs
+    _restart_with_malloc_tunables()
+
+
+def _restart_with_malloc_tunables() -> None:
+    """The `pipeline` command restarts itself once so that commands training in this process (`pipeline stage`,
+    `pipeline bench`) get pipeline.MALLOC_TUNABLES too; glibc reads them only at a process' start."""
+    import sys
+
+    import pipeline
+
+    command = Path(sys.argv[0]).name
+    if pipeline.STARTED_WITH_MALLOC_TUNABLES or command != "pipeline" or not sys.platform.startswith("linux"):
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execv(sys.executable, [sys.executable, "-m", "pipeline", *sys.argv[1:]])
 
 
 # --------------------------------------------------------------------------------------------- helpers
@@ -366,8 +382,6 @@ def params(
     set_: SetOpt = None,
     write: Annotated[bool, typer.Option("--write", help="write the result to the workspace's params.yaml")]
     = False,
-    partial: Annotated[bool, typer.Option("--partial", help="allow stage modules that do not exist yet (their sections "
-                                          "stay empty)")] = False,
     workspace: WorkspaceOpt = Path("."),
 ) -> None:
     """Print the resolved params (Config defaults ← preset ← --set), or write them to params.yaml."""
@@ -376,18 +390,13 @@ def params(
     root = _root(workspace)
     path = root / P.PARAMS_FILE
     sets = list(set_ or [])
-    strict = not partial
     if preset is None and path.is_file():
         old_preset, old_sets = P.read_header(path)
-        known = P.known_structure(strict=strict)
-        resolved = P.validate(P.apply_sets(P.load_params(path), sets, known=known), strict=strict)
+        resolved = P.validate(P.apply_sets(P.load_params(path), sets, known=P.known_structure()))
         preset, header_sets = old_preset, P.merge_sets(old_sets, sets)
     else:
         preset = preset or DEFAULT_PRESET
-        resolved, header_sets = P.resolve_params(preset, sets, strict=strict), sets
-    missing = P.missing_configs() if partial else {}
-    for section, why in missing.items():
-        err.print(f"[yellow]warning: section '{escape(section)}' left empty: {escape(why)}[/yellow]")
+        resolved, header_sets = P.resolve_params(preset, sets), sets
     if write:
         changed = P.write_params(path, resolved, preset, header_sets)
         console.print(f"{escape(str(path))} {'written' if changed else 'unchanged'}")
