@@ -172,7 +172,11 @@ stages:
     - meshpose/geometry/so3.py
     - meshpose/geometry/torch_pose.py
     - meshpose/inference/__init__.py
+    - meshpose/inference/grid.py
     - meshpose/inference/model.py
+    - meshpose/inference/refine.py
+    - meshpose/inference/scoring.py
+    - meshpose/inference/search.py
     - meshpose/model/__init__.py
     - meshpose/model/alignment.py
     - meshpose/model/augment.py
@@ -187,6 +191,7 @@ stages:
     - meshpose/model/resnet.py
     - meshpose/model/sphere_features.py
     - meshpose/model/trainer.py
+    - meshpose/model/view_check.py
     - meshpose/model/visual_hull.py
     - meshpose/progress.py
     - meshpose/render/__init__.py
@@ -230,7 +235,11 @@ stages:
     - meshpose/geometry/so3.py
     - meshpose/geometry/torch_pose.py
     - meshpose/inference/__init__.py
+    - meshpose/inference/grid.py
     - meshpose/inference/model.py
+    - meshpose/inference/refine.py
+    - meshpose/inference/scoring.py
+    - meshpose/inference/search.py
     - meshpose/model/__init__.py
     - meshpose/model/alignment.py
     - meshpose/model/augment.py
@@ -245,6 +254,7 @@ stages:
     - meshpose/model/resnet.py
     - meshpose/model/sphere_features.py
     - meshpose/model/trainer.py
+    - meshpose/model/view_check.py
     - meshpose/model/visual_hull.py
     - meshpose/progress.py
     - meshpose/render/__init__.py
@@ -292,9 +302,14 @@ stages:
     - meshpose/checkpoints.py
     - meshpose/geometry/__init__.py
     - meshpose/geometry/pose.py
+    - meshpose/geometry/so3.py
     - meshpose/geometry/torch_pose.py
     - meshpose/inference/__init__.py
+    - meshpose/inference/grid.py
     - meshpose/inference/model.py
+    - meshpose/inference/refine.py
+    - meshpose/inference/scoring.py
+    - meshpose/inference/search.py
     - meshpose/model/__init__.py
     - meshpose/model/augment.py
     - meshpose/model/backgrounds.py
@@ -304,6 +319,7 @@ stages:
     - meshpose/model/neural_mesh.py
     - meshpose/model/resnet.py
     - meshpose/model/trainer.py
+    - meshpose/model/view_check.py
     - meshpose/progress.py
     - meshpose/render/__init__.py
     - meshpose/render/rasterizer.py
@@ -380,6 +396,7 @@ stages:
     - meshpose/model/neural_mesh.py
     - meshpose/model/resnet.py
     - meshpose/model/trainer.py
+    - meshpose/model/view_check.py
     - meshpose/progress.py
     - meshpose/render/__init__.py
     - meshpose/render/rasterizer.py

@@ -103,6 +103,8 @@ train:
   color_jitter: 0.0
   background_aug: 0.0
   background_textures: 256
+  view_check: 'off'
+  view_check_after: 0.5
   seed: 0
   device: auto
   deterministic: true

@@ -48,3 +48,15 @@ class CalibrationRow(BaseModel):
     scale: float = Field(gt=0, description="apparent size relative to the virtual camera; views are zoomed by 1/scale")
     score: float = Field(description="mean silhouette IoU at the estimate")
     nominal_score: float = Field(description="the same at P_y = I (elevation 0, roll 0, scale 1)")
+
+
+class ViewCheckRow(BaseModel):
+    """artifacts/train/view_checks.parquet: train's front/back self-check of each view (meshpose.model.view_check);
+    empty when train.view_check is off. Merge's fine-tune applies the same verdicts."""
+
+    SCHEMA_VERSION: ClassVar[int] = 1
+    object_id: ObjectId
+    view_index: int = Field(ge=0)
+    own_score: float = Field(description="render-and-compare score at the pose the view was generated at")
+    twin_score: float = Field(description="the same at its front/back twin (180° about the instance's up axis)")
+    flagged: bool = Field(description="the twin won: the view was left out ('drop') or trained at the twin ('twin')")

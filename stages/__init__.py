@@ -1,0 +1,1 @@
+"""One module per pipeline stage (a thin shell: read through stages.catalog, call meshpose, write through schemas)."""

@@ -2,7 +2,8 @@
 
 For each mesh i: R* = R_category_from_i by a rotation search over its vertex features; merged when the aligned
 feature distance is below τ_merge; then the category mesh keeps training on the merged instances' views with
-poses P'_n = P_n·R*ᵀ (the paper's P_n·R*, see meshpose.model.merge.compose_view_rotations). Writes a category
+poses P'_n = P_n·R*ᵀ (the paper's P_n·R*, see meshpose.model.merge.compose_view_rotations), with train's view
+check applied (its flagged views left out or turned, as train did). Writes a category
 model folder (``schemas.model``): evaluate scores it, ``pipeline predict`` uses it. Like train, it never reads
 ground truth.
 """
@@ -32,7 +33,7 @@ from stages.base import (
     set_threads,
 )
 from stages.catalog.models import instance_meshes
-from stages.catalog.training_views import calibration, stack_views
+from stages.catalog.training_views import calibration, stack_views, view_checks
 from stages.catalog.views import view_sets
 
 STAGE = "merge"
@@ -65,10 +66,13 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     if cfg.finetune_epochs > 0 and sum(inst.num_views for inst in chosen) >= 2:  # BatchNorm needs 2 views
         sets = view_sets(ws)
         # P'_n = P_n·R*ᵀ (compose_view_rotations), applied inside stack_views as a frame change
+        verdicts = view_checks(ws)
         images, _, view_rotations = stack_views(
             ws, [sets[inst.object_id] for inst in chosen], calibration(ws),
-            frame_change=lambda i: rotations[chosen[i].mesh_index])
-        config = train_cfg.for_run(base.seed, base.device, epochs=cfg.finetune_epochs)
+            frame_change=lambda i: rotations[chosen[i].mesh_index],
+            checks=(train_cfg.view_check, verdicts) if verdicts is not None else None)
+        # train's verdicts are applied above; the category mesh is not checked a second time
+        config = train_cfg.for_run(base.seed, base.device, epochs=cfg.finetune_epochs, view_check="off")
         features, encoder = finetune_category_mesh(images, view_rotations, features, meshes.vertices, meshes.faces,
                                                    encoder, config, "fine-tune category mesh")
     outputs = save_category_model(out, encoder, settings.model_copy(update={"frame": "learned"}), meshes.vertices,

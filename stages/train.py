@@ -2,8 +2,10 @@
 
 Reads only the super-resolved view sets and their requested offsets (Δaz, Δel). Their poses are either the
 paper's nominal P_m = LookAt(Δaz, Δel) (P_y = I) or, with ``orbit_calibration`` (the default), Zero-1-to-3's true
-orbit from each view set's input camera as estimated from its silhouettes. It never opens ``artifacts/prepare``
-or any ``hidden/`` folder: a test runs it with those unreadable.
+orbit from each view set's input camera as estimated from its silhouettes. With ``view_check`` the views whose
+front/back twin fits their own mesh better are left out or turned midway (meshpose.model.view_check); the
+verdicts go to view_checks.parquet. It never opens ``artifacts/prepare`` or any ``hidden/`` folder: a test runs
+it with those gone.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from meshpose.model.trainer import TrainConfig, make_camera, train_with_progress
 from schemas.manifest import StageManifest
 from schemas.npz import write_npz
 from schemas.parquet import write_rows
-from schemas.train import MESHES_NPZ, CalibrationRow, EpochRow, InstanceMeshRow
+from schemas.train import MESHES_NPZ, CalibrationRow, EpochRow, InstanceMeshRow, ViewCheckRow
 from stages.base import (
     BaseConfig,
     StageConfig,
@@ -34,7 +36,7 @@ from stages.base import (
     require_usable,
     set_threads,
 )
-from stages.catalog.training_views import stack_views
+from stages.catalog.training_views import stack_views, view_check_rows
 from stages.catalog.views import view_sets
 
 STAGE = "train"
@@ -87,15 +89,19 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     write_rows(out / "instances.parquet", [InstanceMeshRow(object_id=vs.object_id, mesh_index=i,
                                                            num_views=len(vs.rows)) for i, vs in enumerate(sets)],
                InstanceMeshRow)
+    checks = view_check_rows(sets, result.view_scores, result.view_flags) if result.view_flags is not None else []
+    write_rows(out / "view_checks.parquet", checks, ViewCheckRow)
     write_rows(out / "history.parquet", [EpochRow(epoch=int(h["epoch"]), loss=float(h["loss"]),
                                                   fg_loss=float(h["fg_loss"]), bg_loss=float(h["bg_loss"]))
                                          for h in result.history], EpochRow)
     stage_result = StageResult(inputs=[ws.stage_dir("superres") / "views.parquet"],
                                outputs=[out / "encoder.pt", out / "meshes.npz", out / "instances.parquet",
-                                        out / "history.parquet", out / "calibration.parquet"])
+                                        out / "history.parquet", out / "calibration.parquet",
+                                        out / "view_checks.parquet"])
     last = result.history[-1] if result.history else {}
     stage_result.counts = {"instances": len(sets), "views": int(len(images)), "epochs": config.epochs,
-                           "final_loss_x1000": int(round(1000 * last.get("loss", float("nan")))) if last else 0}
+                           "final_loss_x1000": int(round(1000 * last.get("loss", float("nan")))) if last else 0,
+                           "views_flagged": sum(c.flagged for c in checks)}
     manifest = finish_stage(ws, STAGE, {"base": base.model_dump(), STAGE: cfg.model_dump()}, stage_result, started,
                             {"meshes": 1, "instances": InstanceMeshRow.SCHEMA_VERSION})
     record_run_info(out, images_per_second_by_epoch=[round(float(h.get("images_per_s", 0.0)), 1)

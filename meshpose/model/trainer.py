@@ -13,6 +13,10 @@ One step, for a batch of views shuffled across meshes:
     4. clutter: ``clutter_per_image`` random feature cells wholly outside the rendered silhouette;
     5. loss = L_fg(f, θ_y, o, N_k, clutter bank) + bg_weight·mean(clutter·θ_y); Adam step; LR schedule step;
     6. θ_y ← momentum update with (f, o); the clutter features enter the FIFO bank.
+
+Optionally (``view_check``), after a share of the epochs every view is scored at its pose and at its front/back
+twin against its own instance mesh (meshpose.model.view_check); views whose twin wins are left out of the rest of
+training, or trained at the twin pose.
 """
 
 from __future__ import annotations
@@ -106,6 +110,12 @@ class TrainConfig(BaseModel):
         0.0, ge=0, le=1, description="Probability that a view is composited over a random procedural texture "
                                      "(meshpose.model.backgrounds); 0 = the paper's white views.")
     background_textures: int = Field(256, ge=1, description="Procedural textures generated for background_aug.")
+    view_check: Literal["off", "drop", "twin"] = Field(
+        "off", description="Front/back self-check of the views after view_check_after of the epochs "
+                           "(meshpose.model.view_check): 'drop' leaves out the views whose 180°-about-up twin pose "
+                           "fits their instance mesh better than their own, 'twin' trains them at the twin pose; "
+                           "'off' = the paper.")
+    view_check_after: float = Field(0.5, gt=0, lt=1, description="Share of the epochs trained before the check.")
     seed: int = Field(0, description="Seed of weights, bank init, shuffling and augmentation.")
     device: str = Field("auto", description="'auto' (CUDA when available), 'cpu', 'cuda', 'cuda:1', ...")
     deterministic: bool = Field(True, description="torch.use_deterministic_algorithms during training on CPU.")
@@ -135,8 +145,10 @@ class TrainResult:
         faces: (F, 3) int64 numpy.
         camera: the :class:`VirtualCamera` the views were interpreted with (use it in merge / evaluate).
         history: one dict per epoch: epoch, loss, fg_loss, bg_loss, lr (at the epoch's end), seconds,
-            images_per_s, visible_per_view.
+            images_per_s, visible_per_view, views (trained this epoch).
         clutter_bank: the final clutter FIFO.
+        view_scores: (N, 2) float32 [own pose, twin pose] scores of the view check, or None when it did not run.
+        view_flags: (N,) bool, True where the twin won (the view was dropped or turned), or None.
     """
 
     encoder: MeshPoseEncoder
@@ -146,6 +158,8 @@ class TrainResult:
     camera: VirtualCamera
     history: list[dict] = field(default_factory=list)
     clutter_bank: ClutterBank | None = None
+    view_scores: np.ndarray | None = None
+    view_flags: np.ndarray | None = None
 
     @property
     def features(self) -> torch.Tensor:
@@ -300,7 +314,7 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
 
     images_t = torch.from_numpy(np.ascontiguousarray(images))  # (N, S, S, 3) uint8, CPU
     mesh_ids_t = torch.from_numpy(mesh_ids_np)
-    rotations_t = torch.from_numpy(rotations_np)
+    rotations_t = torch.from_numpy(rotations_np).clone()  # the view check may turn some; the caller's stay
     n = images_t.shape[0]
 
     if config.visibility == "depth" and n:
@@ -320,12 +334,29 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
                                                   lr_schedule_lambda(config, config.epochs * steps_per_epoch))
 
     history: list[dict] = []
+    active = torch.arange(n)  # the views trained on (all, until a view check drops some)
+    check_epoch = _view_check_epoch(config) if n else None
+    view_scores = view_flags = None
     encoder.train()
     for epoch in range(config.epochs):
+        if epoch == check_epoch:
+            view_scores, view_flags = _check_views(encoder, images_t, rotations_t, mesh_ids_t, bank, camera, config)
+            flagged = torch.from_numpy(view_flags)
+            if config.view_check == "drop" and int((~flagged).sum()) >= 2:
+                active = torch.arange(n)[~flagged]
+            elif config.view_check == "twin" and flagged.any():
+                from meshpose.model.view_check import twin_rotations
+
+                rotations_t[flagged] = twin_rotations(rotations_t[flagged])
+                if visible_all is not None:
+                    turned = flagged.to(device)
+                    visible_all[turned], coverage_all[turned] = _precompute_visibility(
+                        bank, rotations_t[flagged], camera, config, device)
+            encoder.train()
         t0 = time.perf_counter()
         sums = {"loss": 0.0, "fg_loss": 0.0, "bg_loss": 0.0, "visible": 0.0}
         seen = 0
-        batches = _batches(n, config.batch_size, gen)
+        batches = [active[b] for b in _batches(len(active), config.batch_size, gen)]
         for step, idx in enumerate(batches):
             b = len(idx)
             angles = random_inplane_angles(b, config.inplane_aug_deg, gen).to(device)
@@ -381,10 +412,36 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
             "seconds": seconds,
             "images_per_s": seen / seconds if seconds > 0 else float("nan"),
             "visible_per_view": sums["visible"] / max(seen, 1),
+            "views": seen,
         })
     encoder.eval()
     return TrainResult(encoder=encoder, bank=bank, vertices=bank.vertices.cpu().numpy(),
-                       faces=bank.faces.cpu().numpy(), camera=camera, history=history, clutter_bank=clutter_bank)
+                       faces=bank.faces.cpu().numpy(), camera=camera, history=history, clutter_bank=clutter_bank,
+                       view_scores=view_scores, view_flags=view_flags)
+
+
+def _view_check_epoch(config: TrainConfig) -> int | None:
+    """The epoch before which the view check runs (at least one epoch trained before, one after), or None."""
+    if config.view_check == "off" or config.epochs < 2:
+        return None
+    return min(max(1, round(config.view_check_after * config.epochs)), config.epochs - 1)
+
+
+def _check_views(encoder, images_t, rotations_t, mesh_ids_t, bank, camera, config, chunk: int = 64):
+    """(scores (N, 2) float32 [own, twin], flags (N,) bool twin > own) of every view against its own mesh."""
+    from meshpose.model.view_check import view_twin_scores
+
+    own, twin = [], []
+    for start in range(0, len(images_t), chunk):
+        stop = start + chunk
+        maps = extract_features(encoder, images_t[start:stop].numpy(), batch_size=chunk,
+                                image_size=config.image_size, out_device="cpu")
+        o, t = view_twin_scores(maps, rotations_t[start:stop], mesh_ids_t[start:stop],
+                                bank.features.detach().cpu(), bank.vertices.cpu(), camera)
+        own.append(o)
+        twin.append(t)
+    scores = np.stack([np.concatenate(own), np.concatenate(twin)], 1)
+    return scores, scores[:, 1] > scores[:, 0]
 
 
 def train_with_progress(images, mesh_ids, rotations, config: TrainConfig, description: str, **kwargs) -> TrainResult:

@@ -7,25 +7,28 @@ from collections.abc import Callable
 import numpy as np
 
 from schemas.parquet import read_rows
-from schemas.train import CalibrationRow
+from schemas.train import CalibrationRow, ViewCheckRow
 from stages.base import ConfigError, Workspace
 from stages.catalog.views import ViewSet
 
-__all__ = ['stack_views', 'calibration']
+__all__ = ['stack_views', 'calibration', 'view_checks', 'view_check_rows']
 
 
 def stack_views(ws: Workspace, sets: list[ViewSet], calibrated: dict[str, CalibrationRow] | None = None,
-                frame_change: Callable[[int], np.ndarray] | None = None):
+                frame_change: Callable[[int], np.ndarray] | None = None,
+                checks: tuple[str, dict[tuple[str, int], ViewCheckRow]] | None = None):
     """All views of ``sets`` with their training rotations, concatenated.
 
     Without ``calibrated`` a view's rotation is the nominal LookAt(Δaz, Δel) (the paper's P_y = I). With it, the
     true orbit ``R(Δaz, e₀+Δel, θ₀)`` in the upright instance frame and the images zoomed by 1/scale
-    (meshpose.model.orbit_calibration). ``frame_change(i)`` optionally maps set i's frame to another frame
-    (merge: R_category_from_i; rotations become P·Rᵀ).
+    (meshpose.model.orbit_calibration). ``checks`` = (mode, train's verdicts) applies train's view check: a
+    flagged view is left out ('drop') or turned to its front/back twin ('twin'). ``frame_change(i)`` optionally
+    maps set i's frame to another frame (merge: R_category_from_i; rotations become P·Rᵀ).
     Returns images (N, S, S, 3) uint8, set ids (N,) int64 (position in ``sets``), rotations (N, 3, 3) float32.
     """
     from meshpose.model.merge import compose_view_rotations
     from meshpose.model.orbit_calibration import orbit_rotations, rescale_views
+    from meshpose.model.view_check import twin_rotations
 
     images, ids, rotations = [], [], []
     for i, vs in enumerate(sets):
@@ -36,10 +39,17 @@ def stack_views(ws: Workspace, sets: list[ViewSet], calibrated: dict[str, Calibr
             c = calibrated[vs.object_id]
             R = orbit_rotations(vs.deltas_deg, c.elevation_deg, c.theta_deg).numpy()
             views = rescale_views(views, c.scale)
+        if checks is not None:
+            mode, verdicts = checks
+            flagged = np.array([verdicts[(vs.object_id, r.view_index)].flagged for r in vs.rows], bool)
+            if mode == "twin":
+                R = np.where(flagged[:, None, None], twin_rotations(R).numpy(), R)
+            else:
+                views, R = views[~flagged], R[~flagged]
         if frame_change is not None:
             R = compose_view_rotations(R, frame_change(i))
         images.append(views)
-        ids.append(np.full(len(vs.rows), i, np.int64))
+        ids.append(np.full(len(views), i, np.int64))
         rotations.append(R)
     if not images:
         raise ConfigError("no view sets to train on")
@@ -51,3 +61,19 @@ def calibration(ws: Workspace) -> dict[str, CalibrationRow] | None:
     path = ws.stage_dir("train") / "calibration.parquet"
     rows = read_rows(path, CalibrationRow) if path.exists() else []
     return {r.object_id: r for r in rows} or None
+
+
+def view_check_rows(sets: list[ViewSet], scores: np.ndarray, flags: np.ndarray) -> list[ViewCheckRow]:
+    """train's view-check verdicts as rows, in :func:`stack_views` order (scores (N, 2) [own, twin], flags (N,))."""
+    keys = [(vs.object_id, r.view_index) for vs in sets for r in vs.rows]
+    if len(keys) != len(flags):
+        raise ValueError(f"{len(flags)} view-check verdicts for {len(keys)} views")
+    return [ViewCheckRow(object_id=oid, view_index=v, own_score=float(o), twin_score=float(t), flagged=bool(f))
+            for (oid, v), (o, t), f in zip(keys, scores, flags, strict=True)]
+
+
+def view_checks(ws: Workspace) -> dict[tuple[str, int], ViewCheckRow] | None:
+    """train's view-check verdicts {(object id, view index): row}, or None when train.view_check was off."""
+    path = ws.stage_dir("train") / "view_checks.parquet"
+    rows = read_rows(path, ViewCheckRow) if path.exists() else []
+    return {(r.object_id, r.view_index): r for r in rows} or None

@@ -32,7 +32,7 @@ from schemas.merge import AlignmentRow
 from schemas.parquet import ArtifactError, arrow_schema, read_rows, write_rows
 from schemas.prepare import GtPoseRow, HiddenInstanceRow, ImageRow
 from schemas.segment import SegmentRow
-from schemas.train import CalibrationRow, EpochRow, InstanceMeshRow
+from schemas.train import CalibrationRow, EpochRow, InstanceMeshRow, ViewCheckRow
 
 STAGE_MODULES = ["prepare", "segment", "generate", "train", "merge", "evaluate", "manifest"]
 ROT = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
@@ -57,6 +57,7 @@ VALID: dict[type[BaseModel], dict] = {
     CalibrationRow: dict(object_id="img_0001", elevation_deg=12.5, theta_deg=-2.5, scale=1.1, score=0.8,
                          nominal_score=0.7),
     EpochRow: dict(epoch=1, loss=0.125, fg_loss=0.12, bg_loss=0.005),
+    ViewCheckRow: dict(object_id="img_0001", view_index=40, own_score=0.31, twin_score=0.42, flagged=True),
     AlignmentRow: dict(object_id="img_0001", mesh_index=2, rotation=ROT, score=0.9, feature_distance=0.3,
                        merged=True, hypothesis=1),
     PredictionRow: dict(image_id="img_0001", protocol="zero_annotation", rank=0, rotation=ROT, azimuth_deg=10.0,

@@ -117,3 +117,39 @@ def test_train_stage_names_a_missing_weights_file(tmp_path):
         Config(encoder_weights=str(tmp_path / "nope.pth"))
     (tmp_path / "w.pth").write_bytes(b"x")
     assert Config(encoder_weights=str(tmp_path / "w.pth")).encoder_weights.endswith("w.pth")
+
+
+@pytest.mark.parametrize("mode", ["drop", "twin"])
+def test_view_check_finds_the_views_drawn_at_their_twin_pose(colored_sphere_painter, mode):
+    """8 of 40 views are drawn turned 180° about up (a Janus flip) but labelled with their nominal pose: after half
+    the epochs the check flags those 8 and none of the 32 others (measured margin twin − own 0.025–0.057)."""
+    from meshpose.model.view_check import twin_rotations
+
+    n, flipped = 40, 8
+    R = toy_poses(n, seed=1)
+    drawn = R.copy()
+    drawn[:flipped] = twin_rotations(R[:flipped]).numpy()
+    labels = R.copy()
+    config = TrainConfig(encoder="resnet_tiny", image_size=64, epochs=8, batch_size=8, lr=1e-3, seed=0,
+                         device="cpu", view_check=mode)
+    result = train_neural_meshes(colored_sphere_painter(drawn, 64), np.zeros(n, np.int64), labels, config)
+    assert result.view_flags.tolist() == [True] * flipped + [False] * (n - flipped)
+    own, twin = result.view_scores.T
+    assert result.view_scores.shape == (n, 2) and np.all(twin[:flipped] > own[:flipped])
+    assert np.array_equal(labels, R), "the caller's rotations are never turned"
+    seen = [h["views"] for h in result.history]
+    assert seen == [40] * 4 + ([32] * 4 if mode == "drop" else [40] * 4)
+
+
+def test_twin_rotation_is_a_half_turn_about_up():
+    from meshpose.model.view_check import twin_rotations
+
+    R = toy_poses(5, seed=4)
+    T = twin_rotations(R).numpy()
+    assert np.allclose(twin_rotations(T).numpy(), R, atol=1e-6)
+    assert np.allclose(np.linalg.det(T), 1.0, atol=1e-5)
+    up = np.array([0.0, 0.0, 1.0])
+    assert np.allclose(T @ up, R @ up, atol=1e-6)            # the up axis stays where it was
+    x = np.array([1.0, 0.0, 0.0])
+    assert np.allclose(T @ x, -(R @ x), atol=1e-6)           # front and back swap
+    assert TrainConfig().view_check == "off"
