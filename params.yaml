@@ -103,7 +103,7 @@ train:
   color_jitter: 0.0
   background_aug: 0.0
   background_textures: 256
-  view_check: 'off'
+  view_check: none
   view_check_after: 0.5
   seed: 0
   device: auto

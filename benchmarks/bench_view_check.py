@@ -17,7 +17,7 @@ from schemas.train import ViewCheckRow
 def main(root: Path) -> None:
     checks = read_rows(root / "artifacts/train/view_checks.parquet", ViewCheckRow)
     if not checks:
-        sys.exit(f"{root}: view_checks.parquet is empty (train.view_check was off)")
+        sys.exit(f"{root}: view_checks.parquet is empty (train.view_check was none)")
     truth = {(r.object_id, r.view_index): r
              for r in read_rows(root / "artifacts/generate/hidden/true_view_poses.parquet", TrueViewPoseRow)}
     kinds = {"janus": [], "hallucinated": [], "neither": []}

@@ -66,13 +66,15 @@ def views(out: Path) -> None:
     shape = split_instances([make_shape("car", 3)], 1, "car", WorldSettings(), (0, 0))[0]
     noise = EmulatorNoise(janus_p=0.15, orbit_tilt_sigma_deg=10.0, scale_drift=0.05, centre_drift=0.02,
                           hallucination_p=0.3, drift_growth=1.0, detail_loss=0.5)
-    deltas = paper_view_grid_deg(84)[::4]
+    grid = paper_view_grid_deg(84)
+    # the whole orbit at two of the grid's elevations, so the far side's failure modes show
+    deltas = np.concatenate([np.sort(grid[grid[:, 1] == el], axis=0) for el in (0.0, 30.0)])
     v = emulate_views(shape, np.radians([40, 15, 0]), deltas, 128, 230.0, 3.0, noise, np.random.default_rng(4),
                       prior=prior_shape("car", 1, WorldSettings()))
     labels = [f"Δaz {d[0]:+.0f} Δel {d[1]:+.0f}" + (" flip" if j else "") + (" halluc." if h else "")
               for d, j, h in zip(deltas, v.janus, v.hallucinated, strict=True)]
     print(f"orbit tilt of this view set: {v.orbit_tilt_deg:.1f}°")
-    _save(contact_sheet(v.images, labels, cols=7, thumb=128), out / "world_views.png")
+    _save(contact_sheet(v.images, labels, cols=12, thumb=112), out / "world_views.png")
 
 
 def main() -> None:

@@ -52,7 +52,7 @@ class CalibrationRow(BaseModel):
 
 class ViewCheckRow(BaseModel):
     """artifacts/train/view_checks.parquet: train's front/back self-check of each view (meshpose.model.view_check);
-    empty when train.view_check is off. Merge's fine-tune applies the same verdicts."""
+    empty when train.view_check is none. Merge's fine-tune applies the same verdicts."""
 
     SCHEMA_VERSION: ClassVar[int] = 1
     object_id: ObjectId

@@ -72,7 +72,7 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
             frame_change=lambda i: rotations[chosen[i].mesh_index],
             checks=(train_cfg.view_check, verdicts) if verdicts is not None else None)
         # train's verdicts are applied above; the category mesh is not checked a second time
-        config = train_cfg.for_run(base.seed, base.device, epochs=cfg.finetune_epochs, view_check="off")
+        config = train_cfg.for_run(base.seed, base.device, epochs=cfg.finetune_epochs, view_check="none")
         features, encoder = finetune_category_mesh(images, view_rotations, features, meshes.vertices, meshes.faces,
                                                    encoder, config, "fine-tune category mesh")
     outputs = save_category_model(out, encoder, settings.model_copy(update={"frame": "learned"}), meshes.vertices,

@@ -110,11 +110,11 @@ class TrainConfig(BaseModel):
         0.0, ge=0, le=1, description="Probability that a view is composited over a random procedural texture "
                                      "(meshpose.model.backgrounds); 0 = the paper's white views.")
     background_textures: int = Field(256, ge=1, description="Procedural textures generated for background_aug.")
-    view_check: Literal["off", "drop", "twin"] = Field(
-        "off", description="Front/back self-check of the views after view_check_after of the epochs "
+    view_check: Literal["none", "drop", "twin"] = Field(
+        "none", description="Front/back self-check of the views after view_check_after of the epochs "
                            "(meshpose.model.view_check): 'drop' leaves out the views whose 180°-about-up twin pose "
                            "fits their instance mesh better than their own, 'twin' trains them at the twin pose; "
-                           "'off' = the paper.")
+                           "'none' = the paper. (Not 'off': YAML reads that as false.)")
     view_check_after: float = Field(0.5, gt=0, lt=1, description="Share of the epochs trained before the check.")
     seed: int = Field(0, description="Seed of weights, bank init, shuffling and augmentation.")
     device: str = Field("auto", description="'auto' (CUDA when available), 'cpu', 'cuda', 'cuda:1', ...")
@@ -422,7 +422,7 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
 
 def _view_check_epoch(config: TrainConfig) -> int | None:
     """The epoch before which the view check runs (at least one epoch trained before, one after), or None."""
-    if config.view_check == "off" or config.epochs < 2:
+    if config.view_check == "none" or config.epochs < 2:
         return None
     return min(max(1, round(config.view_check_after * config.epochs)), config.epochs - 1)
 

@@ -73,7 +73,7 @@ def view_check_rows(sets: list[ViewSet], scores: np.ndarray, flags: np.ndarray) 
 
 
 def view_checks(ws: Workspace) -> dict[tuple[str, int], ViewCheckRow] | None:
-    """train's view-check verdicts {(object id, view index): row}, or None when train.view_check was off."""
+    """train's view-check verdicts {(object id, view index): row}, or None when train.view_check was none."""
     path = ws.stage_dir("train") / "view_checks.parquet"
     rows = read_rows(path, ViewCheckRow) if path.exists() else []
     return {(r.object_id, r.view_index): r for r in rows} or None

@@ -152,4 +152,4 @@ def test_twin_rotation_is_a_half_turn_about_up():
     assert np.allclose(T @ up, R @ up, atol=1e-6)            # the up axis stays where it was
     x = np.array([1.0, 0.0, 0.0])
     assert np.allclose(T @ x, -(R @ x), atol=1e-6)           # front and back swap
-    assert TrainConfig().view_check == "off"
+    assert TrainConfig().view_check == "none"
