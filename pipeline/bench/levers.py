@@ -48,12 +48,17 @@ WORLDS = ("hard", "clean", "cad")
 
 
 def world_sets(world: str, cad: str | None = None) -> list[str]:
-    """The overrides that make a world (module docstring)."""
-    if world == "hard":
-        return []
-    if world == "clean":
-        from pipeline.presets import CLEAN_WORLD
+    """The overrides that make a world (module docstring). Each world sets every key the clean world changes, so
+    it is the same world whatever the budget's preset (the smoke preset is the clean world)."""
+    from pipeline.presets import CLEAN_WORLD
 
+    if world == "hard":
+        from pipeline.params import defaults
+
+        hard = defaults()
+        return [f"{section}.{key}={_yaml(hard[section][key])}" for section, values in CLEAN_WORLD.items()
+                for key in values]
+    if world == "clean":
         return [f"{section}.{key}={_yaml(value)}" for section, values in CLEAN_WORLD.items()
                 for key, value in values.items()]
     if world == "cad":
@@ -66,7 +71,8 @@ def world_sets(world: str, cad: str | None = None) -> list[str]:
         if len(files) < 2:
             raise ConfigError(f"--cad {cad}: needs at least 2 mesh files (some train, the last tests)")
         train = ",".join(str(f) for f in files[:-1])
-        return [f"prepare.train_shapes={_yaml(train)}", f"prepare.test_shapes={_yaml(str(files[-1]))}"]
+        return world_sets("hard") + [f"prepare.train_shapes={_yaml(train)}",
+                                     f"prepare.test_shapes={_yaml(str(files[-1]))}"]
     raise ValueError(f"unknown world {world!r}")
 
 

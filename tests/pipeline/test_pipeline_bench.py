@@ -188,3 +188,42 @@ def test_tables_show_the_mean_over_aligners_beside_the_seed_drawn_one():
     assert "Acc30 mean over aligners" in md
     assert "| 5 | 170.0 | 0.000 | 0.000 | 0.900 | 9.0 | 0.500 | 0.950 | 1.0 |" in md
     assert report.cell(za).endswith("(0.90)") and "(" not in report.cell(ub)
+
+
+def test_each_world_is_itself_whatever_the_budgets_preset(tmp_path):
+    # the smoke budget's preset is the clean world: the hard world must set its knobs back, not inherit them
+    from pipeline.bench.levers import world_sets
+    from pipeline.params import resolve_params
+
+    hard = resolve_params("smoke", world_sets("hard"))
+    clean = resolve_params("default", world_sets("clean"))
+    assert (hard["prepare"]["looks"], hard["prepare"]["photo"], hard["generate"]["hallucination_p"]) == \
+        ("painted", "rendered", 0.3)
+    assert (clean["prepare"]["looks"], clean["prepare"]["photo"], clean["generate"]["hallucination_p"]) == \
+        ("generator", "flat", 0.0)
+    for name in ("a.off", "b.off", "c.off"):
+        (tmp_path / name).write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    cad = resolve_params("smoke", world_sets("cad", str(tmp_path)))
+    assert cad["generate"]["hallucination_p"] == 0.3
+    assert cad["prepare"]["train_shapes"] == f"{tmp_path / 'a.off'},{tmp_path / 'b.off'}"
+    assert cad["prepare"]["test_shapes"] == str(tmp_path / "c.off")
+
+
+def test_levers_runs_every_world_row_split_and_seed(cli, tmp_path):
+    result = cli("bench", "levers", "--budget", "smoke", "--worlds", "hard,clean", "--splits", "validation,test",
+                 "--seeds", "0,1", "--rows", "paper", "--out", tmp_path)
+    assert result.exit_code == 0, result.output
+    r = json.loads((tmp_path / "levers.json").read_text())
+    cells = {(c["world"], c["split"]): c for c in r["cells"]}
+    assert set(cells) == {(w, s) for w in ("hard", "clean") for s in ("validation", "test")}
+    assert all(c["seeds"] == [0, 1] and c["za_acc30_aligners"]["n"] == 2 and c["ub_acc30"]["n"] == 2
+               for c in cells.values())
+    assert not [run for run in r["runs"] if "error" in run]
+    # two worlds, two sets of photos: the same seed's test images differ between them
+    images = {w: sorted((tmp_path / "levers" / f"{w}-paper-test-s0" / "artifacts" / "prepare" / "images").iterdir())
+              for w in ("hard", "clean")}
+    assert [p.name for p in images["hard"]] == [p.name for p in images["clean"]]
+    assert images["hard"][0].read_bytes() != images["clean"][0].read_bytes()
+    md = (tmp_path / "levers.md").read_text()
+    assert "| hard | paper | validation |" in md and "| clean | paper | test |" in md and " ± " in md
+    assert _png(tmp_path / "levers.png")
