@@ -165,12 +165,14 @@ stages:
     cmd: pipeline stage train
     deps:
     - artifacts/superres
+    - artifacts/segment
     - meshpose/__init__.py
     - meshpose/checkpoints.py
     - meshpose/geometry/__init__.py
     - meshpose/geometry/pose.py
     - meshpose/geometry/so3.py
     - meshpose/geometry/torch_pose.py
+    - meshpose/geometry/views.py
     - meshpose/inference/__init__.py
     - meshpose/inference/grid.py
     - meshpose/inference/model.py
@@ -207,10 +209,13 @@ stages:
     - schemas/model.py
     - schemas/npz.py
     - schemas/parquet.py
+    - schemas/prepare.py
+    - schemas/segment.py
     - schemas/train.py
     - stages/__init__.py
     - stages/base.py
     - stages/catalog/__init__.py
+    - stages/catalog/images.py
     - stages/catalog/training_views.py
     - stages/catalog/views.py
     - stages/registry.py
@@ -228,12 +233,14 @@ stages:
     deps:
     - artifacts/train
     - artifacts/superres
+    - artifacts/segment
     - meshpose/__init__.py
     - meshpose/checkpoints.py
     - meshpose/geometry/__init__.py
     - meshpose/geometry/pose.py
     - meshpose/geometry/so3.py
     - meshpose/geometry/torch_pose.py
+    - meshpose/geometry/views.py
     - meshpose/inference/__init__.py
     - meshpose/inference/grid.py
     - meshpose/inference/model.py
@@ -270,10 +277,13 @@ stages:
     - schemas/model.py
     - schemas/npz.py
     - schemas/parquet.py
+    - schemas/prepare.py
+    - schemas/segment.py
     - schemas/train.py
     - stages/__init__.py
     - stages/base.py
     - stages/catalog/__init__.py
+    - stages/catalog/images.py
     - stages/catalog/models.py
     - stages/catalog/training_views.py
     - stages/catalog/views.py

@@ -105,6 +105,7 @@ train:
   background_textures: 256
   view_check: none
   view_check_after: 0.5
+  input_photo: false
   seed: 0
   device: auto
   deterministic: true

@@ -1,8 +1,9 @@
 """Stage `train`: one neural mesh per instance and one shared contrastive encoder (the paper's §3.2–3.3).
 
-Reads only the super-resolved view sets and their requested offsets (Δaz, Δel). Their poses are either the
-paper's nominal P_m = LookAt(Δaz, Δel) (P_y = I) or, with ``orbit_calibration`` (the default), Zero-1-to-3's true
-orbit from each view set's input camera as estimated from its silhouettes. With ``view_check`` the views whose
+Reads only the super-resolved view sets and their requested offsets (Δaz, Δel) — and, with ``input_photo``,
+segment's crop of each training photo. Their poses are either the paper's nominal P_m = LookAt(Δaz, Δel)
+(P_y = I) or, with ``orbit_calibration`` (the default), Zero-1-to-3's true orbit from each view set's input camera
+as estimated from its silhouettes. With ``view_check`` the views whose
 front/back twin fits their own mesh better are left out or turned midway (meshpose.model.view_check); the
 verdicts go to view_checks.parquet. It never opens ``artifacts/prepare`` or any ``hidden/`` folder: a test runs
 it with those gone.
@@ -27,6 +28,7 @@ from schemas.parquet import write_rows
 from schemas.train import MESHES_NPZ, CalibrationRow, EpochRow, InstanceMeshRow, ViewCheckRow
 from stages.base import (
     BaseConfig,
+    ConfigError,
     StageConfig,
     StageResult,
     Workspace,
@@ -36,6 +38,7 @@ from stages.base import (
     require_usable,
     set_threads,
 )
+from stages.catalog.images import input_photos
 from stages.catalog.training_views import stack_views, view_check_rows
 from stages.catalog.views import view_sets
 
@@ -68,6 +71,9 @@ class Config(StageConfig, TrainConfig):
 def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> StageManifest:
     started = time.time()
     base, cfg = BaseConfig.from_params(params), Config.from_params(params)
+    if cfg.input_photo and cfg.view_check != "none":
+        raise ConfigError("train.input_photo and train.view_check cannot be combined yet (the check's verdicts "
+                          "are per generated view); set one of them off")
     set_threads(base)
     out = ws.stage_dir(STAGE)
     by_id = view_sets(ws)
@@ -77,7 +83,8 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     calibrated = calibrate_view_sets(list(by_id), lambda oid: (by_id[oid].images(ws), by_id[oid].deltas_deg),
                                      make_camera(config)) if cfg.orbit_calibration else None
     write_rows(out / "calibration.parquet", list((calibrated or {}).values()), CalibrationRow)
-    images, mesh_ids, rotations = stack_views(ws, sets, calibrated)
+    photos = input_photos(ws, list(by_id), sets[0].images(ws).shape[1]) if cfg.input_photo else None
+    images, mesh_ids, rotations = stack_views(ws, sets, calibrated, photos=photos)
     result = train_with_progress(images, mesh_ids, rotations, config, "train neural meshes", num_meshes=len(sets))
     save_encoder(out / "encoder.pt", result.encoder, result.model_settings(config, base.category, "instance"))
     clutter = result.clutter_bank.features if result.clutter_bank is not None else \

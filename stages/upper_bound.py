@@ -33,7 +33,7 @@ from stages.base import (
     set_threads,
 )
 from stages.catalog.configs import stage_config
-from stages.catalog.images import training_segments
+from stages.catalog.images import input_photos, training_segments
 from stages.catalog.truth import HiddenTruth, has_hidden_shapes
 from stages.catalog.views import view_sets
 
@@ -46,10 +46,11 @@ class Config(StageConfig):
                                             "shapes and gets none)")
 
 
-def exact_views(ws: Workspace, category: str) -> tuple[np.ndarray, np.ndarray]:
+def exact_views(ws: Workspace, category: str, input_photo: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Exact emulated views of every training instance segment kept, on generate's grid and at its view size,
-    upscaled like superres did. Returns images (N, S, S, 3) uint8 and rotations (N, 3, 3) float32, object
-    frame → camera."""
+    upscaled like superres did; with ``input_photo`` each instance's segmented photo too, at its true pose (as
+    train.input_photo gives the zero-annotation model). Returns images (N, S, S, 3) uint8 and rotations (N, 3, 3)
+    float32, object frame → camera."""
     from meshpose.synth import EmulatorNoise, emulate_views
 
     sets = view_sets(ws, "generate")
@@ -64,6 +65,9 @@ def exact_views(ws: Workspace, category: str) -> tuple[np.ndarray, np.ndarray]:
                               EmulatorNoise.exact(), np.random.default_rng(0))
         images.append(upscale(views.images))
         rotations.append(pascal_pose_to_rotmat(*views.true_poses.T))
+        if input_photo:
+            images.append(input_photos(ws, [row.image_id], images[-1].shape[1])[row.image_id][None])
+            rotations.append(pascal_pose_to_rotmat(*np.asarray(inst.pose, np.float64)[:, None]))
     return np.concatenate(images), np.concatenate(rotations).astype(np.float32)
 
 
@@ -81,7 +85,7 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     if not cfg.enabled or not has_hidden_shapes(ws):
         result.counts = {"trained": 0}
         return finish_stage(ws, STAGE, config, result, started)
-    images, rotations = exact_views(ws, base.category)
+    images, rotations = exact_views(ws, base.category, train_cfg.input_photo)
     require_usable(STAGE, len(images), "exact views")
     train_config = train_cfg.for_run(base.seed, base.device)
     trained = train_with_progress(images, np.zeros(len(images), np.int64), rotations, train_config,

@@ -116,6 +116,10 @@ class TrainConfig(BaseModel):
                            "fits their instance mesh better than their own, 'twin' trains them at the twin pose; "
                            "'none' = the paper. (Not 'off': YAML reads that as false.)")
     view_check_after: float = Field(0.5, gt=0, lt=1, description="Share of the epochs trained before the check.")
+    input_photo: bool = Field(False, description="Train on each instance's segmented input photo too, as one more "
+                                                 "view at its input camera's pose (Δaz = Δel = 0): the photo's own "
+                                                 "looks beside the generator's (the stages that stack the views "
+                                                 "read it; the upper bound gets it at its true pose).")
     seed: int = Field(0, description="Seed of weights, bank init, shuffling and augmentation.")
     device: str = Field("auto", description="'auto' (CUDA when available), 'cpu', 'cuda', 'cuda:1', ...")
     deterministic: bool = Field(True, description="torch.use_deterministic_algorithms during training on CPU.")

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
-from schemas.parquet import read_rows
+import numpy as np
+
+from schemas.npz import read_npz
+from schemas.parquet import ArtifactError, read_rows
 from schemas.prepare import ImageRow
-from schemas.segment import SegmentRow
+from schemas.segment import CROP_NPZ, SegmentRow
 from stages.base import Workspace
 
-__all__ = ['images', 'segments', 'training_segments']
+__all__ = ['images', 'segments', 'training_segments', 'input_photos']
 
 
 def images(ws: Workspace) -> list[ImageRow]:
@@ -23,3 +26,20 @@ def segments(ws: Workspace) -> list[SegmentRow]:
 def training_segments(ws: Workspace) -> list[SegmentRow]:
     """The training images segment kept (status ok)."""
     return [r for r in segments(ws) if r.split == "train" and r.status == "ok"]
+
+
+def input_photos(ws: Workspace, object_ids: list[str], size: int) -> dict[str, np.ndarray]:
+    """{object id: its segmented training photo (segment's crop, the generator's input)} resized to
+    (size, size, 3) uint8 RGB on white — the framing of its generated views."""
+    import cv2
+
+    by_id = {r.image_id: r for r in training_segments(ws)}
+    photos = {}
+    for oid in object_ids:
+        row = by_id.get(oid)
+        if row is None or row.crop_path is None:
+            raise ArtifactError(f"{ws.stage_dir('segment') / 'segments.parquet'}: no kept crop for {oid}, whose "
+                                "view set exists; rerun segment")
+        crop = read_npz(ws.resolve(row.crop_path), CROP_NPZ)["image"]
+        photos[oid] = cv2.resize(crop, (size, size), interpolation=cv2.INTER_AREA)
+    return photos

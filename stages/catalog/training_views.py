@@ -16,16 +16,20 @@ __all__ = ['stack_views', 'calibration', 'view_checks', 'view_check_rows']
 
 def stack_views(ws: Workspace, sets: list[ViewSet], calibrated: dict[str, CalibrationRow] | None = None,
                 frame_change: Callable[[int], np.ndarray] | None = None,
-                checks: tuple[str, dict[tuple[str, int], ViewCheckRow]] | None = None):
+                checks: tuple[str, dict[tuple[str, int], ViewCheckRow]] | None = None,
+                photos: dict[str, np.ndarray] | None = None):
     """All views of ``sets`` with their training rotations, concatenated.
 
     Without ``calibrated`` a view's rotation is the nominal LookAt(Δaz, Δel) (the paper's P_y = I). With it, the
     true orbit ``R(Δaz, e₀+Δel, θ₀)`` in the upright instance frame and the images zoomed by 1/scale
     (meshpose.model.orbit_calibration). ``checks`` = (mode, train's verdicts) applies train's view check: a
     flagged view is left out ('drop') or turned to its front/back twin ('twin'). ``frame_change(i)`` optionally
-    maps set i's frame to another frame (merge: R_category_from_i; rotations become P·Rᵀ).
+    maps set i's frame to another frame (merge: R_category_from_i; rotations become P·Rᵀ). ``photos``
+    ({object id: (S, S, 3) uint8}, stages.catalog.images.input_photos) adds each set's input photo as one more
+    view, last in its set, at the input camera's own pose (Δaz = Δel = 0 on the same orbit), zoomed like its views.
     Returns images (N, S, S, 3) uint8, set ids (N,) int64 (position in ``sets``), rotations (N, 3, 3) float32.
     """
+    from meshpose.geometry.views import nominal_view_rotmat
     from meshpose.model.merge import compose_view_rotations
     from meshpose.model.orbit_calibration import orbit_rotations, rescale_views
     from meshpose.model.view_check import twin_rotations
@@ -33,12 +37,16 @@ def stack_views(ws: Workspace, sets: list[ViewSet], calibrated: dict[str, Calibr
     images, ids, rotations = [], [], []
     for i, vs in enumerate(sets):
         views = vs.images(ws)
+        photo = None if photos is None else photos[vs.object_id][None]
         if calibrated is None:
             R = vs.nominal_rotations
+            R_input = nominal_view_rotmat(0.0, 0.0)[None]
         else:
             c = calibrated[vs.object_id]
             R = orbit_rotations(vs.deltas_deg, c.elevation_deg, c.theta_deg).numpy()
+            R_input = orbit_rotations(np.zeros((1, 2)), c.elevation_deg, c.theta_deg).numpy()
             views = rescale_views(views, c.scale)
+            photo = None if photo is None else rescale_views(photo, c.scale)
         if checks is not None:
             mode, verdicts = checks
             flagged = np.array([verdicts[(vs.object_id, r.view_index)].flagged for r in vs.rows], bool)
@@ -46,6 +54,8 @@ def stack_views(ws: Workspace, sets: list[ViewSet], calibrated: dict[str, Calibr
                 R = np.where(flagged[:, None, None], twin_rotations(R).numpy(), R)
             else:
                 views, R = views[~flagged], R[~flagged]
+        if photo is not None:
+            views, R = np.concatenate([views, photo]), np.concatenate([R, R_input])
         if frame_change is not None:
             R = compose_view_rotations(R, frame_change(i))
         images.append(views)

@@ -103,3 +103,51 @@ def test_evaluate_reports_both_protocols_with_consistent_numbers(chain):
     assert len(aligner) == 1 and aligner[0].error_deg < 1e-3  # the aligner is exact by construction
     assert (ws.root / "artifacts" / "plots" / "errors.csv").exists()
     assert (ws.stage_dir("evaluate") / "errors.png").exists()
+
+
+def test_the_input_photo_is_one_more_view_at_the_input_pose_in_its_views_framing(chain):
+    ws, _, _ = chain
+    from meshpose.model.orbit_calibration import view_silhouettes
+    from stages.catalog.images import input_photos
+    from stages.catalog.training_views import calibration, stack_views
+    from stages.catalog.views import view_sets
+
+    sets = list(view_sets(ws).values())
+    size = sets[0].images(ws).shape[1]
+    photos = input_photos(ws, [vs.object_id for vs in sets], size)
+    images, ids, R = stack_views(ws, sets, calibration(ws))
+    with_photo, ids_p, R_p = stack_views(ws, sets, calibration(ws), photos=photos)
+    assert len(with_photo) == len(images) + len(sets)
+    start = 0
+    for i, vs in enumerate(sets):
+        m = len(vs.rows)
+        own = slice(start + i, start + i + m)  # the set's views, then its photo
+        assert np.array_equal(with_photo[own], images[start:start + m]) and (ids_p[own] == i).all()
+        photo, view0 = with_photo[start + i + m], with_photo[start + i]  # view 0 is the input view Δ = (0, 0)
+        assert ids_p[start + i + m] == i
+        np.testing.assert_allclose(R_p[start + i + m], R_p[start + i], atol=1e-6)
+        a, b = view_silhouettes(np.stack([photo, view0]))
+        assert (a & b).sum() / (a | b).sum() > 0.6, vs.object_id  # the generator's framing: same place and size
+        start += m
+
+
+def test_train_merge_and_upper_bound_take_the_input_photo(chain, tmp_path):
+    import shutil
+
+    from pipeline.params import resolve_params
+    from stages import merge, train, upper_bound
+    from stages.base import ConfigError, Workspace
+
+    ws, _, _ = chain
+    copy = Workspace(tmp_path / "ws")
+    shutil.copytree(ws.root / "artifacts", copy.root / "artifacts")
+    def counts(stage):
+        return json.loads((ws.stage_dir(stage) / "manifest.json").read_text())["counts"]
+
+    params = resolve_params("smoke", ["train.input_photo=true", "train.epochs=2", "merge.finetune_epochs=1"])
+    instances = counts("train")["instances"]
+    assert train.run(params, copy).counts["views"] == counts("train")["views"] + instances
+    merge.run(params, copy)
+    assert upper_bound.run(params, copy).counts["views"] == counts("upper_bound")["views"] + instances
+    with pytest.raises(ConfigError, match="input_photo"):
+        train.run(resolve_params("smoke", ["train.input_photo=true", "train.view_check=drop"]), copy)
