@@ -211,12 +211,12 @@ def test_each_world_is_itself_whatever_the_budgets_preset(tmp_path):
 
 def test_levers_runs_every_world_row_split_and_seed(cli, tmp_path):
     result = cli("bench", "levers", "--budget", "smoke", "--worlds", "hard,clean", "--splits", "validation,test",
-                 "--seeds", "0,1", "--rows", "paper", "--out", tmp_path)
+                 "--seeds", "0", "--rows", "paper", "--out", tmp_path)
     assert result.exit_code == 0, result.output
     r = json.loads((tmp_path / "levers.json").read_text())
     cells = {(c["world"], c["split"]): c for c in r["cells"]}
     assert set(cells) == {(w, s) for w in ("hard", "clean") for s in ("validation", "test")}
-    assert all(c["seeds"] == [0, 1] and c["za_acc30_aligners"]["n"] == 2 and c["ub_acc30"]["n"] == 2
+    assert all(c["seeds"] == [0] and c["za_acc30_aligners"]["n"] == 1 and c["ub_acc30"]["n"] == 1
                for c in cells.values())
     assert not [run for run in r["runs"] if "error" in run]
     # two worlds, two sets of photos: the same seed's test images differ between them
@@ -227,3 +227,15 @@ def test_levers_runs_every_world_row_split_and_seed(cli, tmp_path):
     md = (tmp_path / "levers.md").read_text()
     assert "| hard | paper | validation |" in md and "| clean | paper | test |" in md and " ± " in md
     assert _png(tmp_path / "levers.png")
+
+
+def test_levers_cells_are_the_mean_and_std_over_seeds():
+    from pipeline.bench.levers import aggregate
+
+    runs = [{"world": "hard", "row": "paper", "split": "test", "seed": s, "numbers": {"za_acc30_aligners": v}}
+            for s, v in ((0, 0.2), (1, 0.4), (2, 0.9))]
+    runs.append({"world": "hard", "row": "paper", "split": "test", "seed": 3, "error": "boom"})
+    (cell,) = aggregate(runs, ("world", "row", "split"))
+    assert cell["seeds"] == [0, 1, 2] and cell["za_acc30_aligners"]["n"] == 3
+    assert cell["za_acc30_aligners"]["mean"] == pytest.approx(0.5)
+    assert cell["za_acc30_aligners"]["std"] == pytest.approx(0.3605551, rel=1e-6)  # sample std (ddof 1)
