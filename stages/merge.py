@@ -66,14 +66,13 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     chosen = [inst for inst in instances if merged.merged[inst.mesh_index]]
     if cfg.finetune_epochs > 0 and sum(inst.num_views for inst in chosen) >= 2:  # BatchNorm needs 2 views
         sets = view_sets(ws)
-        view_size = sets[chosen[0].object_id].images(ws).shape[1]
         # P'_n = P_n·R*ᵀ (compose_view_rotations), applied inside stack_views as a frame change
         verdicts = view_checks(ws)
         images, _, view_rotations = stack_views(
             ws, [sets[inst.object_id] for inst in chosen], calibration(ws),
             frame_change=lambda i: rotations[chosen[i].mesh_index],
             checks=(train_cfg.view_check, verdicts) if verdicts is not None else None,
-            photos=input_photos(ws, [inst.object_id for inst in chosen], view_size) if train_cfg.input_photo else None)
+            photos=input_photos(ws, [inst.object_id for inst in chosen]) if train_cfg.input_photo else None)
         # train's verdicts are applied above; the category mesh is not checked a second time
         config = train_cfg.for_run(base.seed, base.device, epochs=cfg.finetune_epochs, view_check="none")
         features, encoder = finetune_category_mesh(images, view_rotations, features, meshes.vertices, meshes.faces,

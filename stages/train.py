@@ -83,7 +83,7 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     calibrated = calibrate_view_sets(list(by_id), lambda oid: (by_id[oid].images(ws), by_id[oid].deltas_deg),
                                      make_camera(config)) if cfg.orbit_calibration else None
     write_rows(out / "calibration.parquet", list((calibrated or {}).values()), CalibrationRow)
-    photos = input_photos(ws, list(by_id), sets[0].images(ws).shape[1]) if cfg.input_photo else None
+    photos = input_photos(ws, list(by_id)) if cfg.input_photo else None
     images, mesh_ids, rotations = stack_views(ws, sets, calibrated, photos=photos)
     result = train_with_progress(images, mesh_ids, rotations, config, "train neural meshes", num_meshes=len(sets))
     save_encoder(out / "encoder.pt", result.encoder, result.model_settings(config, base.category, "instance"))

@@ -33,7 +33,7 @@ from stages.base import (
     set_threads,
 )
 from stages.catalog.configs import stage_config
-from stages.catalog.images import input_photos, training_segments
+from stages.catalog.images import input_photos, resized_photo, training_segments
 from stages.catalog.truth import HiddenTruth, has_hidden_shapes
 from stages.catalog.views import view_sets
 
@@ -57,8 +57,10 @@ def exact_views(ws: Workspace, category: str, input_photo: bool = False) -> tupl
     size = int(stage_config(ws, "generate")["generate"]["image_size"])
     upscale = upscaler_from_settings(section_as(stage_config(ws, "superres"), "superres", UpscalerSettings))
     truth = HiddenTruth(ws)
+    rows = training_segments(ws)
+    photos = input_photos(ws, [row.image_id for row in rows]) if input_photo else {}
     images, rotations = [], []
-    for row in training_segments(ws):
+    for row in rows:
         vs = sets[row.image_id]
         inst = truth.instance(row, size, category)
         views = emulate_views(inst.shape, inst.pose, vs.deltas_deg, size, inst.focal_px, inst.distance,
@@ -66,7 +68,7 @@ def exact_views(ws: Workspace, category: str, input_photo: bool = False) -> tupl
         images.append(upscale(views.images))
         rotations.append(pascal_pose_to_rotmat(*views.true_poses.T))
         if input_photo:
-            images.append(input_photos(ws, [row.image_id], images[-1].shape[1])[row.image_id][None])
+            images.append(resized_photo(photos[row.image_id], images[-1].shape[1])[None])
             rotations.append(pascal_pose_to_rotmat(*np.asarray(inst.pose, np.float64)[:, None]))
     return np.concatenate(images), np.concatenate(rotations).astype(np.float32)
 

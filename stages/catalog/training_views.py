@@ -9,6 +9,7 @@ import numpy as np
 from schemas.parquet import read_rows
 from schemas.train import CalibrationRow, ViewCheckRow
 from stages.base import ConfigError, Workspace
+from stages.catalog.images import resized_photo
 from stages.catalog.views import ViewSet
 
 __all__ = ['stack_views', 'calibration', 'view_checks', 'view_check_rows']
@@ -25,8 +26,9 @@ def stack_views(ws: Workspace, sets: list[ViewSet], calibrated: dict[str, Calibr
     (meshpose.model.orbit_calibration). ``checks`` = (mode, train's verdicts) applies train's view check: a
     flagged view is left out ('drop') or turned to its front/back twin ('twin'). ``frame_change(i)`` optionally
     maps set i's frame to another frame (merge: R_category_from_i; rotations become P·Rᵀ). ``photos``
-    ({object id: (S, S, 3) uint8}, stages.catalog.images.input_photos) adds each set's input photo as one more
-    view, last in its set, at the input camera's own pose (Δaz = Δel = 0 on the same orbit), zoomed like its views.
+    ({object id: (S', S', 3) uint8}, stages.catalog.images.input_photos) adds each set's input photo as one more
+    view, last in its set, resized to the views' size, at the input camera's own pose (Δaz = Δel = 0 on the same
+    orbit), zoomed like its views.
     Returns images (N, S, S, 3) uint8, set ids (N,) int64 (position in ``sets``), rotations (N, 3, 3) float32.
     """
     from meshpose.geometry.views import nominal_view_rotmat
@@ -37,7 +39,7 @@ def stack_views(ws: Workspace, sets: list[ViewSet], calibrated: dict[str, Calibr
     images, ids, rotations = [], [], []
     for i, vs in enumerate(sets):
         views = vs.images(ws)
-        photo = None if photos is None else photos[vs.object_id][None]
+        photo = None if photos is None else resized_photo(photos[vs.object_id], views.shape[1])[None]
         if calibrated is None:
             R = vs.nominal_rotations
             R_input = nominal_view_rotmat(0.0, 0.0)[None]
