@@ -174,6 +174,7 @@ stages:
     - meshpose/geometry/torch_pose.py
     - meshpose/geometry/views.py
     - meshpose/inference/__init__.py
+    - meshpose/inference/gather.py
     - meshpose/inference/grid.py
     - meshpose/inference/model.py
     - meshpose/inference/refine.py
@@ -242,6 +243,7 @@ stages:
     - meshpose/geometry/torch_pose.py
     - meshpose/geometry/views.py
     - meshpose/inference/__init__.py
+    - meshpose/inference/gather.py
     - meshpose/inference/grid.py
     - meshpose/inference/model.py
     - meshpose/inference/refine.py
@@ -315,6 +317,7 @@ stages:
     - meshpose/geometry/so3.py
     - meshpose/geometry/torch_pose.py
     - meshpose/inference/__init__.py
+    - meshpose/inference/gather.py
     - meshpose/inference/grid.py
     - meshpose/inference/model.py
     - meshpose/inference/refine.py
@@ -379,6 +382,7 @@ stages:
     - meshpose/__init__.py
     - meshpose/backends/__init__.py
     - meshpose/backends/crop.py
+    - meshpose/backends/onnx_export.py
     - meshpose/backends/onnx_session.py
     - meshpose/backends/segment.py
     - meshpose/checkpoints.py
@@ -388,6 +392,8 @@ stages:
     - meshpose/geometry/torch_pose.py
     - meshpose/imageio.py
     - meshpose/inference/__init__.py
+    - meshpose/inference/exported.py
+    - meshpose/inference/gather.py
     - meshpose/inference/grid.py
     - meshpose/inference/locate.py
     - meshpose/inference/model.py
@@ -414,6 +420,7 @@ stages:
     - meshpose/viz.py
     - schemas/__init__.py
     - schemas/common.py
+    - schemas/estimator.py
     - schemas/evaluate.py
     - schemas/io.py
     - schemas/manifest.py

@@ -9,7 +9,9 @@ import numpy as np
 
 from meshpose.geometry.pose import project_points
 
-__all__ = ["error_histogram_png", "azimuth_scatter_png", "draw_pose_axes", "draw_mesh_outline"]
+__all__ = ["error_histogram_png", "azimuth_scatter_png", "draw_pose_axes", "draw_mesh_outline", "draw_caption"]
+
+CAPTION_HEIGHT_FRACTION = 0.05
 
 
 def _pyplot():
@@ -84,6 +86,35 @@ def draw_pose_axes(image: np.ndarray, R: np.ndarray, distance: float, focal_px: 
     uv, _ = project_points(pts, R, t, focal_px, np.asarray(principal, float))
     for k, colour in zip((1, 2, 3), ((230, 30, 30), (30, 200, 30), (40, 80, 255)), strict=True):
         cv2.arrowedLine(out, _pt(uv[0]), _pt(uv[k]), colour, thickness, cv2.LINE_AA, tipLength=0.15)
+    return out
+
+
+def draw_caption(image: np.ndarray, text: str, height_fraction: float = CAPTION_HEIGHT_FRACTION) -> np.ndarray:
+    """One line of ASCII ``text`` at the top left of an (H, W, 3) uint8 RGB image (a copy): white with a black
+    outline, legible on any background; its capital height about ``height_fraction`` of the image's shorter
+    side (at least 8 px), shrunk to fit the width.
+
+    The outline is the same glyphs drawn at eight one-step offsets, not a thicker stroke: Hershey glyphs widen
+    with their thickness, so a thick copy under a thin one would not line up."""
+    out = np.ascontiguousarray(image.copy())
+    H, W = out.shape[:2]
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    (w1, h1), _ = cv2.getTextSize(text, font, 1.0, 1)
+    scale = max(8.0, height_fraction * min(H, W)) / h1
+    thickness = max(1, round(scale * 1.6))
+    width = cv2.getTextSize(text, font, scale, thickness)[0][0]
+    margin = max(2, round(0.3 * h1 * scale))
+    if width > W - 2 * margin:
+        scale *= (W - 2 * margin) / width
+        thickness = max(1, round(scale * 1.6))
+    step = max(1, round(thickness * 0.75))
+    (_, th), _ = cv2.getTextSize(text, font, scale, thickness)
+    org = (margin, margin + th)
+    for dx in (-step, 0, step):
+        for dy in (-step, 0, step):
+            if dx or dy:
+                cv2.putText(out, text, (org[0] + dx, org[1] + dy), font, scale, (0, 0, 0), thickness, cv2.LINE_AA)
+    cv2.putText(out, text, org, font, scale, (255, 255, 255), thickness, cv2.LINE_AA)
     return out
 
 

@@ -408,8 +408,9 @@ def params(
 
 _LAZY = {
     "predict": "estimate the pose of new images with a trained workspace",
+    "align": "the alignment of the learned frame to your object frame, from one annotated photo",
     "bench": "benchmarks: accuracy and speed, written as JSON + markdown + plots",
-    "export": "export models (e.g. Zero-1-to-3 to ONNX)",
+    "export": "export models: a trained estimator to ONNX + NPZ, Zero-1-to-3 to ONNX",
 }
 
 

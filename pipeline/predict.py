@@ -208,11 +208,16 @@ def _predict(images: list[Path], model: Path, out: Path, top_k: int, box, alignm
 
 
 def search_settings_of(model_dir: Path):
-    """The pose search a model's own run used: the ``evaluate`` section of the workspace's params.yaml when the
-    model folder sits in a workspace (``<ws>/artifacts/<stage>``), else the defaults."""
+    """The pose search a model's own run used: an exported estimator's recorded settings; the ``evaluate``
+    section of the workspace's params.yaml when the model folder sits in a workspace (``<ws>/artifacts/<stage>``);
+    else the defaults."""
+    from meshpose.inference.exported import exported_search_settings
     from meshpose.inference.predictor import SearchSettings
     from pipeline.params import PARAMS_FILE, load_params
 
+    exported = exported_search_settings(model_dir)
+    if exported is not None:
+        return SearchSettings.model_validate(exported)
     params_file = Path(model_dir).resolve().parent.parent / PARAMS_FILE
     if not params_file.is_file():
         return SearchSettings()

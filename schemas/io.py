@@ -9,7 +9,11 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_path", "atomic_write_bytes", "atomic_write_text", "file_sha256", "tree_sha256"]
+__all__ = ["ArtifactError", "atomic_path", "atomic_write_bytes", "atomic_write_text", "file_sha256", "tree_sha256"]
+
+
+class ArtifactError(ValueError):
+    """An artifact on disk does not match its contract. The message names the file and the problem."""
 
 
 @contextlib.contextmanager

@@ -4,12 +4,18 @@ evaluate, ``pipeline predict`` and the benchmarks read it through ``meshpose.inf
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
 ENCODER_FILE = "encoder.pt"
 MESH_FILE = "category_mesh.npz"
+
+
+def is_model_folder(folder: str | Path) -> bool:
+    """Whether ``folder`` holds a torch model (encoder.pt and category_mesh.npz)."""
+    return (Path(folder) / ENCODER_FILE).is_file() and (Path(folder) / MESH_FILE).is_file()
 
 
 class ModelSettings(BaseModel):

@@ -7,8 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.io import atomic_path
-from schemas.parquet import ArtifactError
+from schemas.io import ArtifactError, atomic_path
 
 __all__ = ["ArraySpec", "NpzSpec", "write_npz", "read_npz"]
 

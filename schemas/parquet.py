@@ -15,15 +15,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from pydantic import BaseModel, ValidationError
 
-from schemas.io import atomic_path
+from schemas.io import ArtifactError, atomic_path
 
 __all__ = ["ArtifactError", "arrow_schema", "write_rows", "read_rows"]
 
 Row = TypeVar("Row", bound=BaseModel)
-
-
-class ArtifactError(ValueError):
-    """An artifact on disk does not match its contract. The message names the file and the problem."""
 
 
 _SCALARS: dict[type, pa.DataType] = {int: pa.int64(), float: pa.float64(), str: pa.string(), bool: pa.bool_()}

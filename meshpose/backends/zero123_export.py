@@ -7,7 +7,9 @@ diffusers model: any weight (768, 772) + bias (768) in its state dict), ``schedu
 
 Needs the ``export`` extra (diffusers, transformers, safetensors, onnx) — imported lazily.
 The UNet is exported with an int64 [B] ``timestep``; the VAE encoder returns ``latent_parameters`` [B,8,h,w]
-(mean ++ logvar). Models above 2 GB get their weights as external data beside ``model.onnx`` in their folder.
+(mean ++ logvar). torch's dynamo exporter writes each model when onnxscript is installed (the ``export`` extra),
+its weights as external data (``model.onnx.data``) beside ``model.onnx``, since the real UNet is above
+protobuf's 2 GB; the TorchScript fallback does so only above 2 GB. ``export.json`` says which wrote each model.
 
     python -m meshpose.backends.zero123_export --from DIFFUSERS_DIR --to ONNX_DIR
 """
@@ -17,8 +19,9 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import warnings
 from pathlib import Path
+
+from meshpose.backends.onnx_export import DYNAMO_MIN_OPSET, export_onnx
 
 __all__ = ["export_zero123", "load_cc_projection", "main", "ZERO123_DDIM_CONFIG"]
 
@@ -76,19 +79,9 @@ def load_cc_projection(diffusers_dir: str | Path):
     return lin
 
 
-def _export(module, args: tuple, path: Path, inputs: list[str], outputs: list[str], dynamic_axes: dict,
-            opset: int) -> None:
-    import torch
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with warnings.catch_warnings(), torch.no_grad():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(module.eval(), args, str(path), input_names=inputs, output_names=outputs,
-                          dynamic_axes=dynamic_axes, opset_version=opset, do_constant_folding=True, dynamo=False)
-
-
-def export_zero123(diffusers_dir: str | Path, onnx_dir: str | Path, opset: int = 17) -> Path:
-    """Write ``onnx_dir`` (the folder contract of :mod:`meshpose.backends.zero123`) from ``diffusers_dir``."""
+def export_zero123(diffusers_dir: str | Path, onnx_dir: str | Path, opset: int = DYNAMO_MIN_OPSET) -> Path:
+    """Write ``onnx_dir`` (the folder contract of :mod:`meshpose.backends.zero123`) from ``diffusers_dir``, and
+    ``export.json``: which exporter wrote each model (:func:`meshpose.backends.onnx_export.export_onnx`)."""
     import torch
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPVisionModelWithProjection
@@ -131,6 +124,12 @@ def export_zero123(diffusers_dir: str | Path, onnx_dir: str | Path, opset: int =
         def forward(self, sample, timestep, encoder_hidden_states):
             return self.unet(sample, timestep, encoder_hidden_states=encoder_hidden_states, return_dict=False)[0]
 
+    exporters: dict[str, str] = {}
+
+    def _export(module, args, path: Path, inputs, outputs, dynamic_axes, opset):
+        exporters[path.parent.name] = export_onnx(module, args, path, inputs, outputs, dynamic_axes, opset,
+                                                  external_data=True)
+
     clip = CLIPVisionModelWithProjection.from_pretrained(str(src / "image_encoder")).float().eval()
     size = clip.config.image_size
     _export(ImageEncoder(clip), (torch.randn(1, 3, size, size),), dst / "image_encoder/model.onnx",
@@ -168,6 +167,7 @@ def export_zero123(diffusers_dir: str | Path, onnx_dir: str | Path, opset: int =
         shutil.copyfile(sched, dst / "scheduler/scheduler_config.json")
     else:
         (dst / "scheduler/scheduler_config.json").write_text(json.dumps(ZERO123_DDIM_CONFIG, indent=2))
+    (dst / "export.json").write_text(json.dumps({"exporters": exporters, "opset": opset}, indent=2) + "\n")
     return dst
 
 
@@ -175,7 +175,7 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(description="Export a diffusers Zero-1-to-3 folder to the ONNX folder contract.")
     p.add_argument("--from", dest="src", required=True, type=Path, help="diffusers folder (kxic/zero123-xl layout)")
     p.add_argument("--to", dest="dst", required=True, type=Path, help="output ONNX folder")
-    p.add_argument("--opset", type=int, default=17)
+    p.add_argument("--opset", type=int, default=DYNAMO_MIN_OPSET)
     a = p.parse_args(argv)
     print(export_zero123(a.src, a.dst, a.opset))
 

@@ -14,7 +14,6 @@ the grid's axes.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -22,20 +21,10 @@ import torch.nn.functional as tnf
 
 from meshpose.geometry.so3 import pascal_pose_grid
 from meshpose.geometry.torch_pose import project_centred_t
+from meshpose.inference.gather import camera_params
+from meshpose.inference.search import COARSE_STEP_DEG, COARSE_VERTICES, SearchTables
 
-if TYPE_CHECKING:
-    from meshpose.inference.search import SearchTables
-
-__all__ = ["camera_params", "default_grid_degrees", "project_vertices", "PoseGrid", "axis_step_deg"]
-
-
-def camera_params(camera) -> tuple[int, float, float]:
-    """(image_size S px, focal_px, distance object units) from a VirtualCamera-like object or a 3-tuple."""
-    if isinstance(camera, (tuple, list)):
-        size, focal, distance = camera
-    else:
-        size, focal, distance = camera.image_size, camera.focal_px, camera.distance
-    return int(size), float(focal), float(distance)
+__all__ = ["default_grid_degrees", "project_vertices", "PoseGrid"]
 
 
 def default_grid_degrees() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -159,22 +148,19 @@ class PoseGrid:
                        torch.as_tensor(z["visible_kp"], device=device), int(size), float(focal), float(distance),
                        axes)
 
-    def search_tables(self, vertices, feature_hw: tuple[int, int], device=None, coarse_step_deg: float = 15.0,
-                      coarse_vertices: int = 162) -> SearchTables:
+    def search_tables(self, vertices, feature_hw: tuple[int, int], device=None,
+                      coarse_step_deg: float = COARSE_STEP_DEG, coarse_vertices: int = COARSE_VERTICES) -> SearchTables:
         """The image-independent tables of the coarse-to-fine search, built once and cached per feature-map size,
-        device and setting (see :class:`SearchTables`). ``vertices`` (K, 3): the ones the grid was built for."""
-        device = torch.device(device) if device is not None else self.grid_kp.device
+        device and setting (see :class:`SearchTables`). ``vertices`` (K, 3): the ones the grid was built for;
+        ``device``: a torch device, or ``"numpy"`` for numpy arrays (to search numpy feature maps)."""
+        as_numpy = isinstance(device, str) and device == "numpy"
+        device = torch.device("cpu" if as_numpy else device) if as_numpy or device is not None else self.grid_kp.device
         h, w = int(feature_hw[0]), int(feature_hw[1])
-        key = (h, w, str(device), float(coarse_step_deg), int(coarse_vertices))
+        key = (h, w, "numpy" if as_numpy else str(device), float(coarse_step_deg), int(coarse_vertices))
         tables = self._tables.get(key)
         if tables is None:
-            from meshpose.inference.search import SearchTables
-
             tables = SearchTables.build(self, vertices, (h, w), device, coarse_step_deg, coarse_vertices)
+            if as_numpy:
+                tables = tables.as_numpy()
             self._tables[key] = tables
         return tables
-
-
-def axis_step_deg(axis: np.ndarray) -> float:
-    """Spacing of a 1-D degree axis (0 for a single value)."""
-    return float(np.median(np.diff(np.sort(axis)))) if len(axis) > 1 else 0.0

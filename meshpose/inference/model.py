@@ -17,7 +17,7 @@ import torch
 from meshpose.checkpoints import read_checkpoint, write_checkpoint
 from meshpose.model.camera import VirtualCamera
 from schemas.merge import CATEGORY_MESH_NPZ
-from schemas.model import ENCODER_FILE, MESH_FILE, ModelSettings
+from schemas.model import ENCODER_FILE, MESH_FILE, ModelSettings, is_model_folder
 from schemas.npz import read_npz, write_npz
 from schemas.parquet import ArtifactError
 
@@ -55,6 +55,23 @@ class CategoryModel:
     def camera(self) -> VirtualCamera:
         return camera_of(self.settings)
 
+    @property
+    def device(self) -> torch.device:
+        return next(self.encoder.parameters()).device
+
+    def feature_maps(self, crops: np.ndarray) -> torch.Tensor:
+        """(N, S, S, 3) uint8 crops → (N, d, h, w) float32 unit feature maps on the encoder's device."""
+        from meshpose.model.trainer import extract_features
+
+        return extract_features(self.encoder, crops, batch_size=16)
+
+    def pose_grid(self, azimuth_deg, elevation_deg, theta_deg):
+        """The fast search's :class:`~meshpose.inference.grid.PoseGrid` for these degree axes, on the encoder's
+        device."""
+        from meshpose.inference.grid import PoseGrid
+
+        return PoseGrid.build(self.vertices, self.camera, azimuth_deg, elevation_deg, theta_deg, device=self.device)
+
 
 def save_encoder(path: Path, encoder: torch.nn.Module, settings: ModelSettings) -> None:
     """Write ``encoder``'s state dict and ``settings`` to ``path`` atomically (byte-identical for equal inputs)."""
@@ -86,10 +103,6 @@ def save_category_model(folder: Path, encoder: torch.nn.Module, settings: ModelS
                                    "features": np.asarray(features, np.float32), "clutter": clutter},
               CATEGORY_MESH_NPZ)
     return [folder / ENCODER_FILE, folder / MESH_FILE]
-
-
-def is_model_folder(folder: Path) -> bool:
-    return (Path(folder) / ENCODER_FILE).is_file() and (Path(folder) / MESH_FILE).is_file()
 
 
 def load_category_model(folder: Path, device: str | torch.device = "cpu") -> CategoryModel:

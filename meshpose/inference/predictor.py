@@ -27,15 +27,18 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
-import cv2
 import numpy as np
-import torch
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from meshpose.geometry.pose import rotmat_to_pascal_pose
-from meshpose.inference.grid import PoseGrid
+from meshpose.inference.exported import (
+    ExportedModel,
+    exported_search_settings,
+    is_exported_folder,
+    load_exported_model,
+)
 from meshpose.inference.locate import (
     CROP_FIT,
     FIT_SEARCH,
@@ -46,12 +49,16 @@ from meshpose.inference.locate import (
     crop_object,
     locate_object,
 )
-from meshpose.inference.model import CategoryModel, is_model_folder, load_category_model
 from meshpose.inference.search import PoseHypothesis
-from schemas.parquet import ArtifactError
+from schemas.io import ArtifactError
+from schemas.model import is_model_folder
 
-__all__ = ["SearchSettings", "PoseEstimator", "Prediction", "PoseHypothesis", "CATEGORY_HALF_EXTENTS",
-           "DEFAULT_HALF_EXTENT", "resolve_model_dir", "aligned", "degree_axis", "check_degree_grid"]
+if TYPE_CHECKING:       # torch is imported only where a torch model needs it: an exported model runs without it
+    from meshpose.inference.grid import PoseGrid
+    from meshpose.inference.model import CategoryModel
+
+__all__ = ["SearchSettings", "PoseEstimator", "Prediction", "Alignment", "PoseHypothesis", "CATEGORY_HALF_EXTENTS",
+           "DEFAULT_HALF_EXTENT", "resolve_model_dir", "aligned", "caption", "degree_axis", "check_degree_grid"]
 
 DEFAULT_HALF_EXTENT = (0.25, 0.5, 0.2)
 # Mean half-extents (x width, y length, z height) of meshpose.synth.shapes' procedural instances (unit length).
@@ -121,6 +128,17 @@ class SearchSettings(BaseModel):
 
 
 @dataclass
+class Alignment:
+    """The result of :meth:`PoseEstimator.align`: the alignment A (3, 3) float64 (learned frame ← object frame,
+    ``R_object = R·A``), the photo's unaligned prediction, and its best hypothesis in the object frame (the
+    user's own pose, by construction: draw it to check the angles given)."""
+
+    A: np.ndarray
+    prediction: Prediction
+    aligned: PoseHypothesis
+
+
+@dataclass
 class Prediction:
     """The result of :meth:`PoseEstimator.estimate`: hypotheses (best first), the crop, and the RGB image used."""
 
@@ -129,17 +147,22 @@ class Prediction:
     image: np.ndarray
 
 
+def _is_model_folder(path: Path) -> bool:
+    return is_model_folder(path) or is_exported_folder(path)
+
+
 def resolve_model_dir(model_dir: str | Path) -> Path:
-    """A model folder: ``model_dir`` itself, or ``model_dir/artifacts/merge`` when given a workspace root."""
+    """A model folder (a torch one, or an exported estimator): ``model_dir`` itself, or
+    ``model_dir/artifacts/merge`` when given a workspace root."""
     path = Path(model_dir).expanduser()
-    if not is_model_folder(path) and is_model_folder(path / "artifacts" / "merge"):
+    if not _is_model_folder(path) and _is_model_folder(path / "artifacts" / "merge"):
         path = path / "artifacts" / "merge"
     if not path.is_dir():
         raise ArtifactError(f"{path}: model folder not found (expected a trained workspace's artifacts/merge)")
     return path
 
 
-def _category_of(model: CategoryModel) -> str | None:
+def _category_of(model: CategoryModel | ExportedModel) -> str | None:
     """The model's category: its settings, or the manifest beside a folder written before they recorded it."""
     if model.settings.category or model.folder is None:
         return model.settings.category
@@ -148,6 +171,12 @@ def _category_of(model: CategoryModel) -> str | None:
         return str(manifest["config"]["base"]["category"])
     except (OSError, ValueError, KeyError, TypeError):
         return None
+
+
+def caption(h: PoseHypothesis) -> str:
+    """The overlay's one-line ASCII caption: angles in whole degrees, the score to three decimals."""
+    return (f"az {np.degrees(h.azimuth):.0f} el {np.degrees(h.elevation):.0f} th {np.degrees(h.theta):.0f} "
+            f"score {h.score:.3f}")
 
 
 def aligned(h: PoseHypothesis, A: np.ndarray) -> PoseHypothesis:
@@ -161,9 +190,14 @@ class PoseEstimator:
     """Category-level pose of new images with a trained model.
 
     Use :meth:`load`; then :meth:`predict` (hypotheses), :meth:`estimate` (hypotheses + crop),
-    :meth:`estimate_crops` (crops already in the virtual camera) and :meth:`overlay` (a picture)."""
+    :meth:`estimate_crops` (crops already in the virtual camera) and :meth:`overlay` (a picture).
 
-    def __init__(self, model: CategoryModel, search: SearchSettings | None = None, grid: PoseGrid | None = None,
+    ``model`` is a torch :class:`~meshpose.inference.model.CategoryModel` or an exported
+    :class:`~meshpose.inference.exported.ExportedModel` (onnxruntime + numpy, fast mode only); the search is the
+    same code on both."""
+
+    def __init__(self, model: CategoryModel | ExportedModel, search: SearchSettings | None = None,
+                 grid: PoseGrid | None = None,
                  alignment=None, extent: tuple[float, float, float] | None = None,
                  crop_fit: float | tuple[float, ...] | list[float] | None = None):
         self.model = model
@@ -171,14 +205,17 @@ class PoseEstimator:
         self.camera = model.camera
         self.grid = grid
         if self.search.mode == "fast":
-            device = next(model.encoder.parameters()).device
             if self.grid is None:
-                self.grid = PoseGrid.build(model.vertices, self.camera, *self.search.grid_axes(), device=device)
+                self.grid = model.pose_grid(*self.search.grid_axes())
             if (self.grid.image_size, round(self.grid.focal_px, 6), self.grid.distance) != \
                     (self.camera.image_size, round(self.camera.focal_px, 6), self.camera.distance):
                 raise ValueError("the PoseGrid was built for another camera than this model's")
-        self.features = torch.as_tensor(np.asarray(model.features, np.float32))
-        self.clutter = torch.as_tensor(np.asarray(model.clutter, np.float32))
+        elif isinstance(model, ExportedModel):
+            raise ValueError(f"{model.folder}: an exported estimator searches in mode 'fast' only (the reference "
+                             f"search rasterises with torch); load the torch model folder for mode "
+                             f"{self.search.mode!r}")
+        self.features = np.asarray(model.features, np.float32)
+        self.clutter = np.asarray(model.clutter, np.float32)
         self.alignment = None if alignment is None else check_rotation(alignment)
         self.category = _category_of(model)
         self.extent = tuple(float(e) for e in (extent or CATEGORY_HALF_EXTENTS.get(self.category or "",
@@ -207,34 +244,42 @@ class PoseEstimator:
 
         Args:
             model_dir: a model folder (``artifacts/merge``, ``artifacts/upper_bound``, …: encoder.pt,
-                category_mesh.npz), or a workspace root holding ``artifacts/merge``.
-            search: how poses are searched (default :class:`SearchSettings`: evaluate's defaults); ``mode`` and
-                ``refine_steps`` override its fields.
+                category_mesh.npz), a workspace root holding ``artifacts/merge``, or an exported estimator
+                (``pipeline export estimator``: run with onnxruntime and numpy, torch not imported; fast mode,
+                with the exported grid's axes).
+            search: how poses are searched (default: an exported folder's recorded settings, else
+                :class:`SearchSettings`: evaluate's defaults); ``mode`` and ``refine_steps`` override its fields.
             grid: fast mode's poses instead of the search settings' axes: a (azimuth_deg, elevation_deg,
                 theta_deg) triple of 1-D degree sequences, or a prebuilt :class:`PoseGrid` for this model's camera.
             alignment: optional 3×3 rotation A (learned frame ← object frame, ``R_object = R·A``).
-            device: 'cpu', 'cuda', 'auto'.
+            device: 'cpu', 'cuda', 'auto' (a torch model; an exported one runs on onnxruntime's best provider).
             extent: half-extents of the overlay box; default from the model's category.
             crop_fit: the box's long side as a fraction of the virtual image: one value, or several to try
                 (the crop whose best hypothesis scores highest wins); None → ``FIT_SEARCH`` in fast mode,
                 ``CROP_FIT`` in reference mode.
         """
-        from meshpose.model.trainer import resolve_device
-
-        search = search or SearchSettings()
+        folder = resolve_model_dir(model_dir)
+        if search is None:
+            exported = exported_search_settings(folder)
+            search = SearchSettings() if exported is None else SearchSettings.model_validate(exported)
         overrides = {k: v for k, v in (("mode", mode), ("refine_steps", refine_steps)) if v is not None}
         if overrides:
             search = SearchSettings.model_validate(search.model_dump() | overrides)
-        dev = resolve_device(device)
-        model = load_category_model(resolve_model_dir(model_dir), device=dev)
+        if is_exported_folder(folder):
+            model = load_exported_model(folder)
+        else:
+            from meshpose.inference.model import load_category_model
+            from meshpose.model.trainer import resolve_device
+
+            model = load_category_model(folder, device=resolve_device(device))
         pose_grid = None
         if search.mode == "fast" and grid is not None:
-            if isinstance(grid, PoseGrid):
+            if hasattr(grid, "search_tables"):
                 pose_grid = grid
             else:
                 if len(grid) != 3:
                     raise ValueError("grid must be a PoseGrid or (azimuth_deg, elevation_deg, theta_deg)")
-                pose_grid = PoseGrid.build(model.vertices, model.camera, *grid, device=dev)
+                pose_grid = model.pose_grid(*grid)
         return cls(model, search, pose_grid, alignment=alignment, extent=extent, crop_fit=crop_fit)
 
     # -------------------------------------------------------------------------------------------- predict
@@ -275,36 +320,56 @@ class PoseEstimator:
             hyps = [aligned(h, A) for h in hyps]
         return Prediction(hyps, info, rgb)
 
+    def align(self, image, azimuth_deg: float, elevation_deg: float, theta_deg: float, box: Box | None = None
+              ) -> Alignment:
+        """The alignment of the learned frame to an object frame from one photo the user annotated.
+
+        As the zero-annotation protocol does with its one annotated image
+        (:func:`meshpose.metrics.alignment_from_one`): the photo's best hypothesis R (learned frame → camera) and
+        the given pose R_true (object frame → camera, PASCAL3D+ angles in degrees: azimuth, elevation, in-plane
+        theta) give A = Rᵀ·R_true. Pass A as ``alignment`` (or ``pipeline predict --alignment``) and every
+        prediction comes in the object frame. ``image``, ``box``: as :meth:`estimate`."""
+        from meshpose.geometry.pose import pascal_pose_to_rotmat
+        from meshpose.metrics import alignment_from_one
+
+        pred = self.estimate(image, box, top_k=1, alignment=np.eye(3))
+        if not pred.hypotheses:
+            raise ValueError("no pose hypothesis for the photo")
+        best = pred.hypotheses[0]
+        R_true = pascal_pose_to_rotmat(*np.radians([azimuth_deg, elevation_deg, theta_deg]))
+        A = check_rotation(alignment_from_one(best.rotation, R_true))
+        return Alignment(A, pred, aligned(best, A))
+
     def estimate_crops(self, crops: np.ndarray, top_k: int | None = None) -> list[list[PoseHypothesis]]:
         """Hypotheses (the model's frame, best first) for (N, S, S, 3) uint8 crops already in the virtual camera;
         ``top_k`` defaults to the search settings'."""
-        from meshpose.model.trainer import extract_features
-
         top_k = self.search.top_k if top_k is None else int(top_k)
         crops = np.asarray(crops)
         S = self.camera.image_size
         if crops.ndim != 4 or crops.shape[1:] != (S, S, 3):
             raise ValueError(f"crops must be (N, {S}, {S}, 3) uint8, got {crops.shape}")
-        return self.estimate_maps(extract_features(self.model.encoder, crops, batch_size=16), top_k)
+        return self.estimate_maps(self.model.feature_maps(crops), top_k)
 
-    def estimate_maps(self, maps: torch.Tensor, top_k: int | None = None) -> list[list[PoseHypothesis]]:
-        """Hypotheses (best first) for (N, d, h, w) feature maps the encoder already computed."""
+    def estimate_maps(self, maps, top_k: int | None = None) -> list[list[PoseHypothesis]]:
+        """Hypotheses (best first) for (N, d, h, w) feature maps the encoder already computed (torch or numpy)."""
         top_k = self.search.top_k if top_k is None else int(top_k)
         return [sorted(self._search(fmap, top_k), key=lambda h: -h.score) for fmap in maps]
 
-    def _search(self, fmap: torch.Tensor, top_k: int) -> list[PoseHypothesis]:
-        features = self.features.to(fmap.device)
+    def _search(self, fmap, top_k: int) -> list[PoseHypothesis]:
         if self.search.mode == "fast":
             from meshpose.inference.search import estimate_pose
 
             clutter = None
             if self.search.background_weight > 0 and len(self.clutter):
-                clutter = self.clutter.to(fmap.device)
-            return estimate_pose(fmap, self.model.vertices, features, self.camera, self.grid, top_k=top_k,
+                clutter = self.clutter
+            return estimate_pose(fmap, self.model.vertices, self.features, self.camera, self.grid, top_k=top_k,
                                  refine_steps=self.search.refine_steps, clutter_features=clutter,
                                  background_weight=self.search.background_weight)
+        import torch
+
         from meshpose.inference.reference import estimate_pose_reference
 
+        features = torch.as_tensor(self.features, device=fmap.device)
         return estimate_pose_reference(fmap, self.model.vertices, self.model.faces, features, self.camera,
                                        steps=self.search.reference_steps)[:top_k]
 
@@ -316,8 +381,9 @@ class PoseEstimator:
 
         ``crop_info``: from :meth:`estimate` (``Prediction.crop``); None → estimated again (the crop depends on
         the fit the estimate chooses).
-        ``label``: text written at the top left (default: score and angles in degrees; '' for none)."""
-        from meshpose.viz import draw_pose_axes
+        ``label``: text written at the top left (default :func:`caption`: angles in degrees and the score as
+        ``pipeline predict`` prints it; '' for none)."""
+        from meshpose.viz import draw_caption, draw_pose_axes
 
         rgb, _ = as_rgb(image)
         if crop_info is None:
@@ -329,14 +395,5 @@ class PoseEstimator:
         out = draw_pose_axes(rgb, np.asarray(hypothesis.rotation, float), crop_info.camera.distance,
                              crop_info.focal_px, crop_info.principal, extent=self.extent, thickness=thickness)
         if label is None:
-            label = (f"az {np.degrees(hypothesis.azimuth):.0f} el {np.degrees(hypothesis.elevation):.0f} "
-                     f"th {np.degrees(hypothesis.theta):.0f} score {hypothesis.score:.2f}")
-        if label:
-            (w1, h1), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 1.0, 1)
-            scale = max(0.25, min(max(H, W) / 900, (W - 6) / w1))
-            org = (3, int(round(h1 * scale)) + 4)
-            cv2.putText(out, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255),
-                        max(2, round(3 * scale)), cv2.LINE_AA)
-            cv2.putText(out, label, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), max(1, round(scale)),
-                        cv2.LINE_AA)
-        return out
+            label = caption(hypothesis)
+        return draw_caption(out, label) if label else out

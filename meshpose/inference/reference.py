@@ -40,7 +40,7 @@ import torch.nn.functional as tnf
 
 from meshpose.geometry.pose import canonical_pascal_angles, pascal_pose_to_rotmat
 from meshpose.geometry.torch_pose import pascal_pose_to_rotmat_t, project_centred_t
-from meshpose.inference.grid import camera_params
+from meshpose.inference.gather import camera_params
 from meshpose.inference.scoring import clutter_similarity_map
 from meshpose.inference.search import PoseHypothesis
 from meshpose.render import interpolate, rasterize

@@ -1,4 +1,5 @@
-"""Batched gradient refinement of rotations on the gather score (the fast search's last step)."""
+"""Batched gradient refinement of rotations on the gather score (the fast search's last step); numpy, with a
+:class:`~meshpose.inference.gather.GatherScorer` of either array library."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import math
 
 import numpy as np
 
-from meshpose.inference.scoring import GatherScorer
+from meshpose.inference.gather import GatherScorer, to_numpy
 
 __all__ = ["exp_so3", "gradient_refine"]
 
@@ -42,7 +43,7 @@ def gradient_refine(scorer: GatherScorer, rotations, step_rad: float = math.radi
     R = np.array(np.asarray(rotations, np.float64).reshape(-1, 3, 3))
     n = R.shape[0]
     sc, g = scorer(R, grad=True)
-    best, grad = sc.double().cpu().numpy(), g.double().cpu().numpy()
+    best, grad = to_numpy(sc).astype(np.float64), to_numpy(g).astype(np.float64)
     delta = np.full(n, float(step_rad))
     alphas = np.asarray(factors, np.float64)
     kept = np.ones(n, bool)
@@ -61,7 +62,7 @@ def gradient_refine(scorer: GatherScorer, rotations, step_rad: float = math.radi
         step = delta[run, None] * alphas[None]                                     # (m, a)
         cand = exp_so3(step[..., None] * direction[:, None]) @ R[run][:, None]    # (m, a, 3, 3)
         sc, g = scorer(cand, grad=True)
-        sc, g = sc.double().cpu().numpy(), g.double().cpu().numpy()
+        sc, g = to_numpy(sc).astype(np.float64), to_numpy(g).astype(np.float64)
         pick = sc.argmax(1)
         rows = np.arange(len(run))
         top = sc[rows, pick]

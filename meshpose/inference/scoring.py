@@ -13,12 +13,11 @@ A test image's feature map F (d, h, w) (unit rows over d, from the encoder) is c
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn.functional as tnf
 
-from meshpose.inference.grid import PoseGrid, camera_params
+from meshpose.inference.gather import GatherScorer, clutter_similarity_map, padded_similarity
+from meshpose.inference.grid import PoseGrid
 
 __all__ = ["bilinear_cells", "bilinear_take", "similarity_maps", "clutter_similarity_map", "sample_maps",
            "sample_single_map", "visible_mean_score", "padded_similarity", "pad_maps", "GatherScorer",
@@ -47,9 +46,6 @@ def bilinear_take(flat: torch.Tensor, base: torch.Tensor, fx: torch.Tensor, fy: 
     return top + fy * (v10 + fx * (v11 - v10) - top)
 
 
-# refinement: line-search steps (× δ) tried per iteration, and the step below which all vertices are used
-
-
 def similarity_maps(feature_map, features) -> torch.Tensor:
     """Per-vertex similarity maps S_k(p) = ⟨θ_k, F(p)⟩.
 
@@ -62,16 +58,6 @@ def similarity_maps(feature_map, features) -> torch.Tensor:
     F = torch.as_tensor(feature_map, dtype=torch.float32)
     theta = torch.as_tensor(features, dtype=torch.float32, device=F.device)
     return torch.einsum("kd,dhw->khw", theta, F)
-
-
-def clutter_similarity_map(feature_map, clutter_features) -> torch.Tensor:
-    """NeMo's clutter score: max over clutter (background) features c of ⟨c, F(p)⟩.
-
-    feature_map: (d, h, w); clutter_features: (C, d) unit rows. Returns (h, w) float32.
-    """
-    F = torch.as_tensor(feature_map, dtype=torch.float32)
-    C = torch.as_tensor(clutter_features, dtype=torch.float32, device=F.device)
-    return torch.einsum("cd,dhw->chw", C, F).amax(0)
 
 
 def sample_maps(maps: torch.Tensor, grid_kn: torch.Tensor) -> torch.Tensor:
@@ -100,103 +86,9 @@ def visible_mean_score(sim: torch.Tensor, visible: torch.Tensor, bg: torch.Tenso
     return (values * vis).sum(0) / vis.sum(0).clamp_min(1.0)
 
 
-def padded_similarity(feature_map, features, clutter_features=None, background_weight: float = 1.0) -> torch.Tensor:
-    """Similarity maps of :func:`similarity_maps` with a one-cell zero border, flat: (K, (h+2)·(w+2)) float32.
-
-    The border makes a bilinear footprint that leaves the map read zeros (``grid_sample``'s zero padding) without
-    any bounds test; row k, cell (i, j) of the map sits at ``k·(h+2)·(w+2) + (i+1)·(w+2) + (j+1)``. With
-    ``clutter_features`` (C, d) every row is ``S_k − background_weight·B`` (see :func:`score_poses`).
-    """
-    F = torch.as_tensor(feature_map, dtype=torch.float32)
-    d = F.shape[0]
-    theta = torch.as_tensor(features, dtype=torch.float32, device=F.device)
-    Fp = tnf.pad(F, (1, 1, 1, 1))
-    S = theta @ Fp.reshape(d, -1)
-    if clutter_features is not None:
-        S = S - background_weight * clutter_similarity_map(Fp, clutter_features).reshape(1, -1)
-    return S
-
-
 def pad_maps(maps: torch.Tensor) -> torch.Tensor:
     """(K, h, w) maps → (K, (h+2)·(w+2)) with a zero border."""
     return tnf.pad(maps, (1, 1, 1, 1)).reshape(maps.shape[0], -1)
-
-
-class GatherScorer:
-    """Scores (and their gradients) of arbitrary rotations against one image's flat similarity array (all
-    vertices, or the subset ``vertex_index``).
-
-    Per rotation R (mesh → camera) and vertex k: P = R·V_k, camera point C = P + (0, 0, −D), cell coordinates
-    x = s·P_x/z + w/2 − ½, y = −s·P_y/z + h/2 − ½ (z = −C_z, s = focal·w/S), visible iff front-facing and inside;
-    the score is the mean over visible vertices of the bilinear sample (one ``index_select`` of the four corners
-    in a zero-bordered flat array). The gradient is taken w.r.t. a camera-frame rotation vector ω of
-    ``exp([ω]×)·R`` (so dP = ω × P), with the visibility held fixed, from the bilinear interpolant's derivatives:
-    ∇_ω = mean_k P_k × ∂val_k/∂P_k.
-    """
-
-    def __init__(self, flat: torch.Tensor, feature_hw: tuple[int, int], vertices: torch.Tensor, camera,
-                 normals: torch.Tensor | None = None, vertex_index: torch.Tensor | None = None):
-        self.flat = flat.reshape(-1)
-        self.h, self.w = int(feature_hw[0]), int(feature_hw[1])
-        size, focal, self.distance = camera_params(camera)
-        self.sx, self.sy = focal * self.w / size, focal * self.h / size
-        V = vertices.to(device=self.flat.device, dtype=self.flat.dtype)
-        N = tnf.normalize(V, dim=-1) if normals is None else normals.to(V)
-        rows = torch.arange(V.shape[0], device=V.device)
-        if vertex_index is not None:          # score with these vertices only (rows of ``flat`` stay vertex k's)
-            rows = torch.as_tensor(vertex_index, dtype=torch.int64, device=V.device)
-            V, N = V[rows], N[rows]
-        self.K = V.shape[0]
-        self.VN = torch.cat([V, N]).T.contiguous()                                 # (3, 2K)
-        # front-facing ⇔ (R·n)·(R·V + t) < 0 ⇔ (R·n)_z > n·V / D, as (R·n)·(R·V) = n·V
-        self.front_threshold = (N * V).sum(-1) / self.distance
-        # a point at distance r from the centre projects within f·r/√(D² − r²) px of the principal point, so
-        # when that stays inside the image for every vertex no inside test (or clamping) is needed
-        r = float(torch.linalg.vector_norm(V, dim=-1).max()) if self.K else 0.0
-        self.always_inside = r < self.distance and focal * r / math.sqrt(self.distance**2 - r**2) < size / 2 - 1e-3
-        stride = (self.h + 2) * (self.w + 2)
-        self.rows = rows * stride + (self.w + 3)
-        dev, dt = V.device, V.dtype
-        self.offsets = torch.tensor([0, 1, self.w + 2, self.w + 3], dtype=torch.int64, device=dev)
-        self.scale = torch.tensor([self.sx, -self.sy], dtype=dt, device=dev).reshape(1, 2, 1)
-        self.shift = torch.tensor([self.w / 2.0 - 0.5, self.h / 2.0 - 0.5], dtype=dt, device=dev).reshape(1, 2, 1)
-        self.limit = torch.tensor([self.w - 0.5, self.h - 0.5], dtype=dt, device=dev).reshape(1, 2, 1)
-        self.cell_stride = torch.tensor([1.0, self.w + 2.0], dtype=dt, device=dev).reshape(1, 2, 1)
-
-    def __call__(self, rotations, grad: bool = False):
-        """rotations (..., 3, 3) (torch or numpy) → scores (...) [, gradients (..., 3) w.r.t. the camera-frame
-        rotation vector], torch float32 on the similarity array's device."""
-        rotations = torch.as_tensor(rotations)
-        lead = rotations.shape[:-2]
-        R = rotations.to(device=self.flat.device, dtype=self.flat.dtype).reshape(-1, 3)
-        n, K = R.shape[0] // 3, self.K
-        P = (R @ self.VN).reshape(n, 3, 2 * K)
-        Pxy, Pz = P[:, :2, :K], P[:, 2, :K]
-        vis = P[:, 2, K:] > self.front_threshold
-        iz = 1.0 / (self.distance - Pz if self.always_inside else (self.distance - Pz).clamp_min(1e-6))
-        xy = Pxy * (iz.unsqueeze(1) * self.scale) + self.shift                    # (n, 2, K) cell coordinates
-        if not self.always_inside:
-            vis &= ((xy > -0.5) & (xy < self.limit)).all(1)
-            xy = torch.maximum(torch.minimum(xy, self.limit), torch.full_like(xy, -1.0))
-        corner = torch.floor(xy)
-        f = xy - corner
-        fx, fy = f[:, 0], f[:, 1]
-        base = (corner * self.cell_stride).sum(1).to(torch.int64) + self.rows
-        v = self.flat.index_select(0, (base.unsqueeze(-1) + self.offsets).reshape(-1)).reshape(n, K, 2, 2)
-        dv = v[..., 1] - v[..., 0]                                                 # (n, K, 2) along x, rows y0, y1
-        rows_x = v[..., 0] + fx.unsqueeze(-1) * dv                                 # x-interpolated rows
-        top, dy = rows_x[..., 0], rows_x[..., 1] - rows_x[..., 0]
-        weight = vis.to(top.dtype)
-        weight = weight / weight.sum(-1, keepdim=True).clamp_min(1.0)
-        scores = ((top + fy * dy) * weight).sum(-1).reshape(lead)
-        if not grad:
-            return scores
-        dx = dv[..., 0] + fy * (dv[..., 1] - dv[..., 0])                            # ∂val/∂x
-        a_xy = torch.stack([dx, dy], 1) * (weight * iz).unsqueeze(1) * self.scale  # ∂/∂P_x, ∂/∂P_y (weighted)
-        a_z = (a_xy * Pxy).sum(1) * iz                                             # ∂/∂P_z
-        A = torch.cat([a_xy, a_z.unsqueeze(1)], 1)
-        g = torch.linalg.cross(P[:, :, :K], A, dim=1).sum(-1)                      # Σ_k P_k × ∂val_k/∂P_k
-        return scores, g.reshape(*lead, 3)
 
 
 def score_rotations(flat: torch.Tensor, feature_hw: tuple[int, int], vertices: torch.Tensor, rotations: torch.Tensor,

@@ -14,17 +14,26 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
-import torch.nn.functional as tnf
+from array_api_compat import array_namespace, device, is_torch_array
+from scipy.ndimage import maximum_filter
 
 from meshpose.geometry.pose import geodesic_distance, pascal_pose_to_rotmat, rotmat_to_pascal_pose
-from meshpose.inference.grid import PoseGrid, axis_step_deg
+from meshpose.inference.gather import GatherScorer, no_grad_for, padded_similarity, take_rows, to_numpy
 from meshpose.inference.refine import gradient_refine
-from meshpose.inference.scoring import GatherScorer, bilinear_cells, padded_similarity
 
-__all__ = ["SearchTables", "farthest_point_subset", "select_distinct_poses", "PoseHypothesis", "estimate_pose"]
+if TYPE_CHECKING:
+    from meshpose.inference.grid import PoseGrid
+
+__all__ = ["SearchTables", "farthest_point_subset", "select_distinct_poses", "PoseHypothesis", "estimate_pose",
+           "axis_step_deg", "COARSE_STEP_DEG", "COARSE_VERTICES"]
+
+
+def axis_step_deg(axis: np.ndarray) -> float:
+    """Spacing of a 1-D degree axis (0 for a single value)."""
+    return float(np.median(np.diff(np.sort(axis)))) if len(axis) > 1 else 0.0
 
 
 def farthest_point_subset(points: np.ndarray, n: int) -> np.ndarray:
@@ -40,6 +49,9 @@ def farthest_point_subset(points: np.ndarray, n: int) -> np.ndarray:
     return np.sort(chosen)
 
 
+# the coarse sub-grid's spacing and vertex count (the exported estimator stores its tables for these)
+COARSE_STEP_DEG = 15.0
+COARSE_VERTICES = 162
 _LINE_SEARCH_FACTORS = (2.0, 1.0, 0.5, 0.25)
 _ALL_VERTICES_BELOW_DEG = 1.0
 
@@ -47,6 +59,9 @@ _ALL_VERTICES_BELOW_DEG = 1.0
 @dataclass
 class SearchTables:
     """Image-independent tables of the coarse-to-fine search for one grid, feature-map size and device.
+
+    ``build`` makes them with torch from a :class:`~meshpose.inference.grid.PoseGrid`; the search reads them in
+    either array library (the exported estimator stores them as numpy, ``meshpose.inference.exported``).
 
     Attributes:
         h, w: feature map size; similarity arrays are flat (K·(h+2)·(w+2)) with a zero border (``padded_similarity``).
@@ -67,20 +82,29 @@ class SearchTables:
     h: int
     w: int
     coarse_index: np.ndarray
-    coarse_cells: torch.Tensor
-    coarse_count: torch.Tensor
-    coarse_vertex_index: torch.Tensor
+    coarse_cells: Any
+    coarse_count: Any
+    coarse_vertex_index: Any
     stride: np.ndarray
     neighbour_offsets: np.ndarray
     coarse_shape: tuple[int, int, int] | None
     azimuth_wraps: bool
     coarse_step_rad: float
-    vertices: torch.Tensor
-    normals: torch.Tensor
+    vertices: Any
+    normals: Any
+
+    ARRAYS = ("coarse_index", "coarse_cells", "coarse_count", "coarse_vertex_index", "stride", "neighbour_offsets",
+              "vertices", "normals")
 
     @classmethod
-    def build(cls, grid: PoseGrid, vertices, feature_hw, device, coarse_step_deg: float = 15.0,
-              coarse_vertices: int = 162) -> SearchTables:
+    def build(cls, grid: PoseGrid, vertices, feature_hw, device, coarse_step_deg: float = COARSE_STEP_DEG,
+              coarse_vertices: int = COARSE_VERTICES) -> SearchTables:
+        """The tables of ``grid`` (its vertices (K, 3)) for (h, w) feature maps, as torch tensors on ``device``."""
+        import torch
+        import torch.nn.functional as tnf
+
+        from meshpose.inference.scoring import bilinear_cells
+
         h, w = feature_hw
         V = torch.as_tensor(np.asarray(vertices) if not isinstance(vertices, torch.Tensor) else vertices,
                             dtype=torch.float32).to(device)
@@ -119,26 +143,29 @@ class SearchTables:
         return cls(h, w, coarse_index, cells.contiguous(), count.to(torch.float32).clamp_min(1.0), subset, stride,
                    offsets, coarse_shape, bool(wraps), math.radians(coarse_step), V, tnf.normalize(V, dim=-1))
 
-    def local_maxima(self, scores: torch.Tensor) -> torch.Tensor:
-        """(Pc,) bool: coarse poses scoring at least as high as their 26 sub-grid neighbours (azimuth wrapping
-        around when it is a full circle); all True when the grid is not Cartesian."""
-        if self.coarse_shape is None:
-            return torch.ones_like(scores, dtype=torch.bool)
-        S3 = scores.reshape(self.coarse_shape)
-        low = torch.finfo(S3.dtype).min
-        if self.azimuth_wraps:
-            S3 = torch.cat([S3[-1:], S3, S3[:1]], 0)
-        else:
-            S3 = tnf.pad(S3, (0, 0, 0, 0, 1, 1), value=low)
-        S3 = tnf.pad(S3, (1, 1, 1, 1), value=low)
-        pooled = tnf.max_pool3d(S3[None, None], 3, stride=1)[0, 0]
-        return (scores.reshape(self.coarse_shape) >= pooled).reshape(-1)
+    def as_numpy(self) -> SearchTables:
+        """The same tables as numpy arrays (to store them, or to search numpy feature maps)."""
+        return SearchTables(**{k: to_numpy(v) if k in self.ARRAYS else v for k, v in vars(self).items()})
 
-    def coarse_scores(self, flat: torch.Tensor) -> torch.Tensor:
+    def local_maxima(self, scores) -> np.ndarray:
+        """(Pc,) bool numpy: coarse poses (scores (Pc,), either library) scoring at least as high as their 26
+        sub-grid neighbours (azimuth wrapping around when it is a full circle); all True when the grid is not
+        Cartesian."""
+        scores = to_numpy(scores)
+        if self.coarse_shape is None:
+            return np.ones(scores.shape, bool)
+        S3 = scores.reshape(self.coarse_shape)
+        modes = ("wrap" if self.azimuth_wraps else "constant", "constant", "constant")
+        pooled = maximum_filter(S3, size=3, mode=modes, cval=-np.inf)
+        return (S3 >= pooled).reshape(-1)
+
+    def coarse_scores(self, flat):
         """(Pc,) mean similarity over the visible coarse vertices (nearest cell), from a flat
-        ``padded_similarity``."""
-        values = flat.reshape(-1).index_select(0, self.coarse_cells.reshape(-1)).reshape(self.coarse_cells.shape)
-        return values.sum(1) / self.coarse_count
+        ``padded_similarity`` (the tables' array library)."""
+        xp = array_namespace(flat)
+        values = xp.reshape(take_rows(xp.reshape(flat, (-1,)), xp.reshape(self.coarse_cells, (-1,))),
+                            tuple(self.coarse_cells.shape))
+        return xp.sum(values, axis=1) / self.coarse_count
 
 
 def select_distinct_poses(rotations: np.ndarray, scores, top_k: int, min_separation_deg: float = 20.0,
@@ -148,7 +175,7 @@ def select_distinct_poses(rotations: np.ndarray, scores, top_k: int, min_separat
 
     rotations: (P, 3, 3); scores: (P,) array-like.
     """
-    s = np.asarray(scores.detach().cpu() if isinstance(scores, torch.Tensor) else scores, np.float64)
+    s = to_numpy(scores).astype(np.float64)
     order = np.argsort(-s, kind="stable")[:pool]
     R = np.asarray(rotations, np.float64)
     thr = math.radians(min_separation_deg)
@@ -186,14 +213,17 @@ class PoseHypothesis:
 
 def estimate_pose(feature_map, vertices, features, camera, grid: PoseGrid, top_k: int = 3, refine_steps: int = 40,
                   nms_deg: float = 20.0, n_starts: int | None = None, clutter_features=None,
-                  background_weight: float = 1.0, coarse_step_deg: float = 15.0,
-                  coarse_vertices: int = 162, refine_tol_deg: float = 0.2) -> list[PoseHypothesis]:
+                  background_weight: float = 1.0, coarse_step_deg: float = COARSE_STEP_DEG,
+                  coarse_vertices: int = COARSE_VERTICES, refine_tol_deg: float = 0.2) -> list[PoseHypothesis]:
     """Pose of the object in one image: coarse grid scoring, local maxima, batched refinement; best first.
+
+    Runs in the array library of ``feature_map`` (torch on its device, or numpy) with ``grid``'s tables in it.
 
     Args:
         feature_map: (d, h, w) unit feature map of the image. vertices: (K, 3); features: (K, d) unit rows.
         camera: the camera ``grid`` was built for (VirtualCamera-like or (S, focal_px, distance)).
-        grid: :class:`PoseGrid` (precomputed once; its search tables are built on first use and cached in it).
+        grid: :class:`PoseGrid` (precomputed once; its search tables are built on first use and cached in it), or
+            any object with its ``rotations``, ``angles``, ``shape``, ``axes_deg`` and ``search_tables``.
         top_k: hypotheses returned (distinct: ≥ nms_deg apart on the grid, ≥ nms_deg/2 after refinement).
         refine_steps: at most this many line-search iterations (0 = grid poses only; the two phases share
             them), stopped early once every start has converged to ``refine_tol_deg``. nms_deg: NMS radius in
@@ -207,11 +237,13 @@ def estimate_pose(feature_map, vertices, features, camera, grid: PoseGrid, top_k
     Returns:
         list of :class:`PoseHypothesis`, sorted by score (descending), at most ``top_k``.
     """
-    with torch.no_grad():
-        F = torch.as_tensor(feature_map, dtype=torch.float32)
+    with no_grad_for(feature_map):
+        xp = array_namespace(feature_map)
+        F = xp.asarray(feature_map, dtype=xp.float32)
         h, w = int(F.shape[1]), int(F.shape[2])
-        flat = padded_similarity(F, features, clutter_features, background_weight).reshape(-1)
-        tables = grid.search_tables(vertices, (h, w), F.device, coarse_step_deg, coarse_vertices)
+        flat = xp.reshape(padded_similarity(F, features, clutter_features, background_weight), (-1,))
+        tables = grid.search_tables(vertices, (h, w), device(F) if is_torch_array(F) else "numpy", coarse_step_deg,
+                                    coarse_vertices)
         coarse = tables.coarse_scores(flat)
         scorer = GatherScorer(flat, (h, w), tables.vertices, camera, tables.normals)
         coarse_scorer = GatherScorer(flat, (h, w), tables.vertices, camera, tables.normals,
@@ -219,8 +251,8 @@ def estimate_pose(feature_map, vertices, features, camera, grid: PoseGrid, top_k
         batch = n_starts or 2 * top_k
         # the coarse grid's local maxima (distinct hills), best first and ≥ nms_deg apart, are refined; the other
         # distinct grid modes only fill the list up when there are fewer hills than top_k
-        coarse_np = coarse.cpu().numpy()
-        peaks = np.flatnonzero(tables.local_maxima(coarse).cpu().numpy())
+        coarse_np = to_numpy(coarse)
+        peaks = np.flatnonzero(tables.local_maxima(coarse_np))
         chosen = select_distinct_poses(grid.rotations[tables.coarse_index[peaks]], coarse_np[peaks],
                                        max(4 * top_k, batch), nms_deg)
         maxima = tables.coarse_index[peaks[chosen]]
@@ -237,7 +269,7 @@ def estimate_pose(feature_map, vertices, features, camera, grid: PoseGrid, top_k
                 angles = np.stack(rotmat_to_pascal_pose(R), -1)
             else:
                 best_index, refined = _best_neighbours(scorer, grid, tables, todo)
-                angles, refined = grid.angles[best_index], refined.cpu().numpy()
+                angles, refined = grid.angles[best_index], to_numpy(refined)
             kept = _distinct(kept + _hypotheses(angles, refined), thr)[:top_k]
             if len(kept) == top_k:
                 break
@@ -249,7 +281,7 @@ def estimate_pose(feature_map, vertices, features, camera, grid: PoseGrid, top_k
                              and all(geodesic_distance(hyp.rotation, grid.rotations[i]) >= thr for hyp in kept)])
             if len(todo):
                 best_index, refined = _best_neighbours(scorer, grid, tables, todo[:top_k - len(kept)])
-                kept = _distinct(kept + _hypotheses(grid.angles[best_index], refined.cpu().numpy()), thr)[:top_k]
+                kept = _distinct(kept + _hypotheses(grid.angles[best_index], to_numpy(refined)), thr)[:top_k]
     return kept
 
 
@@ -279,7 +311,7 @@ def _refine_modes(scorer, coarse_scorer, rotations, kept, tables: SearchTables, 
     switch = max(math.radians(_ALL_VERTICES_BELOW_DEG), tol_rad)
     R, _, used, alive = gradient_refine(coarse_scorer, rotations, tables.coarse_step_rad / 2, steps, switch,
                                         _LINE_SEARCH_FACTORS, merge_rad, others,
-                                        None if others is None else coarse_scorer(others).cpu().numpy())
+                                        None if others is None else to_numpy(coarse_scorer(others)))
     R, scores, _, _ = gradient_refine(scorer, R[alive], 2 * switch, max(steps - used, 1), tol_rad,
                                       _LINE_SEARCH_FACTORS)
     return R, scores
@@ -287,12 +319,11 @@ def _refine_modes(scorer, coarse_scorer, rotations, kept, tables: SearchTables, 
 
 def _best_neighbours(scorer: GatherScorer, grid: PoseGrid, tables: SearchTables, modes: np.ndarray):
     """For each coarse mode (grid index), the best full-grid pose among its sub-grid cell's neighbours (all
-    vertices, gather scoring): (grid indices (n,), scores (n,) float32 torch)."""
+    vertices, gather scoring): (grid indices (n,), scores (n,) float64 numpy)."""
     offsets = tables.neighbour_offsets
     shape = grid.shape
-    device = scorer.flat.device
     if len(offsets) == 1 or shape is None:
-        return modes, scorer(torch.as_tensor(grid.rotations[modes], dtype=torch.float32, device=device))
+        return modes, to_numpy(scorer(grid.rotations[modes])).astype(np.float64)
     na, ne, nt = shape
     ia, rest = np.divmod(modes, ne * nt)
     ie, it = np.divmod(rest, nt)
@@ -303,6 +334,6 @@ def _best_neighbours(scorer: GatherScorer, grid: PoseGrid, tables: SearchTables,
     e = np.clip(ie[:, None] + offsets[None, :, 1], 0, ne - 1)
     t = np.clip(it[:, None] + offsets[None, :, 2], 0, nt - 1)
     neighbours = (a * ne + e) * nt + t                                              # (n, m)
-    scores = scorer(torch.as_tensor(grid.rotations[neighbours], dtype=torch.float32, device=device))
-    top, arg = scores.max(1)
-    return neighbours[np.arange(len(modes)), arg.cpu().numpy()], top
+    scores = to_numpy(scorer(grid.rotations[neighbours])).astype(np.float64)
+    arg = scores.argmax(1)
+    return neighbours[np.arange(len(modes)), arg], scores[np.arange(len(modes)), arg]

@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
-import torch
-
-from meshpose.geometry.torch_pose import project_points_t
+if TYPE_CHECKING:   # torch is imported where a method needs it: the exported estimator reads cameras without torch
+    import torch
 
 __all__ = ["DEFAULT_DISTANCE", "DEFAULT_SPHERE_RADIUS", "DEFAULT_SPHERE_FRACTION", "default_focal_px",
            "default_feature_stride", "VirtualCamera"]
@@ -89,7 +89,7 @@ class VirtualCamera:
 
     def extrinsics(self, R: torch.Tensor) -> torch.Tensor:
         """Translation t (B, 3) = (0, 0, −distance) for rotations R (B, 3, 3), in R's dtype/device."""
-        t = torch.zeros(R.shape[:-2] + (3,), dtype=R.dtype, device=R.device)
+        t = R.new_zeros(R.shape[:-2] + (3,))
         t[..., 2] = -self.distance
         return t
 
@@ -99,6 +99,8 @@ class VirtualCamera:
 
     def to_camera_frame(self, vertices: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
         """Mesh-frame vertices (K, 3) → camera-frame (B, K, 3) for rotations R (B, 3, 3)."""
+        import torch
+
         return torch.einsum("bij,kj->bki", R, vertices.to(R.dtype)) + self.extrinsics(R)[:, None, :]
 
     def project(self, vertices: torch.Tensor, R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -110,8 +112,10 @@ class VirtualCamera:
         Returns:
             uv: (B, K, 2) image pixels (column, row); depth: (B, K) = −z_cam in object units.
         """
+        from meshpose.geometry.torch_pose import project_points_t
+
         points = vertices.to(R.dtype).expand(R.shape[0], *vertices.shape)
-        principal = torch.tensor(self.principal, dtype=R.dtype, device=R.device)
+        principal = R.new_tensor(self.principal)
         return project_points_t(points, R, self.extrinsics(R), self.focal_px, principal)
 
     # ----------------------------------------------------------------- pixel ↔ feature-map coordinates
@@ -125,7 +129,7 @@ class VirtualCamera:
 
     def uv_to_cell(self, uv: torch.Tensor) -> torch.Tensor:
         """Image pixels (..., 2) → integer feature cell (column, row) (..., 2) int64 (floor(uv / stride))."""
-        return torch.div(uv, self.feature_stride, rounding_mode="floor").long()
+        return uv.div(self.feature_stride, rounding_mode="floor").long()
 
     def inside_image(self, uv: torch.Tensor) -> torch.Tensor:
         """(..., 2) pixels → (...) bool, True where 0 ≤ u < S and 0 ≤ v < S."""

@@ -116,3 +116,42 @@ def test_crop_fit_option_fixes_the_fit(cli, workspace, images, tmp_path):
     assert result.exit_code == 0, result.output
     record = json.loads((tmp_path / f"{images[0].stem}_pose.json").read_text())
     assert record["crop"]["fit"] == 0.66
+
+
+def test_align_writes_the_file_predict_reads_and_predict_then_returns_the_given_pose(cli, workspace, images,
+                                                                                      tmp_path):
+    """`pipeline align` composes A from the photo's prediction and the user's angles; predicting the same photo
+    with --alignment A gives those angles back (the aligned best hypothesis is the user's pose)."""
+    out = tmp_path / "A.json"
+    result = cli("align", images[0], "--azimuth", "120", "--elevation", "15", "--theta", "-5",
+                 "--model", workspace / "artifacts" / "merge", "--out", out)
+    assert result.exit_code == 0, result.output
+    record = json.loads(out.read_text())
+    A = np.asarray(record["alignment"])
+    np.testing.assert_allclose(A @ A.T, np.eye(3), atol=1e-9)
+    assert record["from"]["azimuth_deg"] == 120.0
+    picture = cv2.imread(str(out.with_suffix(".png")))
+    assert picture is not None and picture.shape == cv2.imread(str(images[0])).shape
+    predicted = tmp_path / "pred"
+    result = cli("predict", images[0], "--model", workspace / "artifacts" / "merge", "--out", predicted,
+                 "--alignment", out, "--top-k", "1")
+    assert result.exit_code == 0, result.output
+    best = json.loads((predicted / f"{images[0].stem}_pose.json").read_text())["hypotheses"][0]
+    assert abs((best["azimuth_deg"] - 120.0 + 180.0) % 360.0 - 180.0) < 0.5
+    assert abs(best["elevation_deg"] - 15.0) < 0.5 and abs(best["theta_deg"] + 5.0) < 0.5
+
+
+def test_export_estimator_cli_writes_a_folder_predict_runs(cli, workspace, images, tmp_path):
+    target = tmp_path / "estimator"
+    result = cli("export", "estimator", "--from", workspace, "--to", target)
+    assert result.exit_code == 0, result.output
+    assert "MiB" in result.output and (target / "estimator.json").is_file()
+    torch_out, onnx_out = tmp_path / "torch", tmp_path / "onnx"
+    for model, out in ((workspace / "artifacts" / "merge", torch_out), (target, onnx_out)):
+        result = cli("predict", images[0], "--model", model, "--out", out, "--top-k", "1")
+        assert result.exit_code == 0, result.output
+    a, b = (json.loads((o / f"{images[0].stem}_pose.json").read_text())["hypotheses"][0] for o in (torch_out,
+                                                                                                     onnx_out))
+    np.testing.assert_allclose(a["rotation"], b["rotation"], atol=1e-3)
+    result = cli("export", "estimator", "--from", tmp_path / "nothing", "--to", tmp_path / "x")
+    assert result.exit_code == 2 and "nothing" in result.output

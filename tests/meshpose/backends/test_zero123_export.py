@@ -117,6 +117,15 @@ def test_export_writes_the_contract(onnx_dir):
     assert unet_in["sample"][1:] == [8, 32, 32] and unet_in["encoder_hidden_states"][1:] == [1, 768]
 
 
+def test_every_model_went_through_the_dynamo_exporter(onnx_dir):
+    """With onnxscript (the export extra) no model falls back to TorchScript; export.json says so."""
+    pytest.importorskip("onnxscript")
+    record = json.loads((onnx_dir / "export.json").read_text())
+    assert record["exporters"] == {name: "dynamo" for name in ("image_encoder", "cc_projection", "vae_encoder",
+                                                               "vae_decoder", "unet")}
+    assert record["opset"] >= 18
+
+
 def test_onnx_sampler_matches_torch_step_for_step(diffusers_dir, onnx_dir):
     gen = Zero123OnnxGenerator(onnx_dir, steps=STEPS, guidance_scale=SCALE)
     ref_trace, ref_img = torch_reference(diffusers_dir, _crop(), DELTAS, seed=11)

@@ -37,6 +37,6 @@ def test_clutter_features_reach_the_search_only_when_weighted(monkeypatch, weigh
     for kwargs in seen:
         assert kwargs["background_weight"] == weight
         if expect_clutter:
-            assert torch.equal(kwargs["clutter_features"], torch.from_numpy(clutter))
+            assert np.array_equal(np.asarray(kwargs["clutter_features"]), clutter)
         else:
             assert kwargs["clutter_features"] is None

@@ -237,3 +237,23 @@ def test_grid_poses_only_and_axes_survive_the_cache(mesh, camera, tmp_path):
     fm = synthetic_feature_map(V, features, camera, rot(52.5, 15.0, 0.0))
     hyps = estimate_pose(fm, V, features, camera, again, top_k=2, refine_steps=0)
     assert deg(hyps[0].rotation, rot(52.5, 15.0, 0.0)) < 1e-6                      # a grid pose, off the sub-grid
+
+
+@pytest.mark.parametrize("with_clutter", [False, True])
+def test_the_search_on_numpy_arrays_is_the_search_on_torch_tensors(mesh, camera, grid, with_clutter):
+    """The exported estimator searches numpy feature maps (no torch): the same hypotheses, to float rounding,
+    as on torch tensors — coarse scores, local maxima, refinement and fill-up alike."""
+    V, features = mesh
+    clutter = torch.nn.functional.normalize(torch.randn(4, 32, generator=torch.Generator().manual_seed(5)), dim=-1)
+    for pose in ((37.3, 12.7, 3.1), (201.4, -7.2, -12.5)):
+        fm = synthetic_feature_map(V, features, camera, rot(*pose),
+                                   background_features=clutter if with_clutter else None)
+        kwargs = {"top_k": 3, "clutter_features": clutter if with_clutter else None, "background_weight": 0.5}
+        on_torch = estimate_pose(fm, V, features, camera, grid, **kwargs)
+        kwargs["clutter_features"] = None if not with_clutter else clutter.numpy()
+        on_numpy = estimate_pose(fm.numpy(), V.numpy(), features.numpy(), camera, grid, **kwargs)
+        assert len(on_numpy) == len(on_torch) == 3
+        for a, b in zip(on_torch, on_numpy, strict=True):
+            assert deg(a.rotation, b.rotation) < 1e-3 and a.score == pytest.approx(b.score, abs=1e-6)
+    numpy_tables = grid.search_tables(V, (32, 32), "numpy")
+    assert isinstance(numpy_tables.coarse_cells, np.ndarray) and isinstance(numpy_tables.vertices, np.ndarray)
