@@ -34,6 +34,7 @@ prepare:
   background: white
   test_background: white
   max_faces: 2000
+  decimation: cluster
   kitti_min_box_px: 40.0
   kitti_max_truncation: 0.15
   kitti_max_occlusion: 0

@@ -70,6 +70,10 @@ class Config(StageConfig):
     background: Literal["white", "clutter"] = Field("white", description="training photo background")
     test_background: Literal["white", "clutter"] = Field("white", description="test photo background")
     max_faces: int = Field(2000, ge=100, description="mesh-folder shapes are decimated to this many faces")
+    decimation: Literal["cluster", "quadric"] = Field(
+        "cluster", description="how mesh-folder shapes are decimated: 'cluster' (vertex clustering; keeps CAD "
+                               "soups' silhouettes best, BENCHMARKS.md) or 'quadric' (trimesh + "
+                               "fast-simplification; clusters when it cannot reach max_faces)")
     kitti_min_box_px: float = Field(40.0, ge=0, description="kitti: minimum 2-D box height, pixels (0 keeps all)")
     kitti_max_truncation: float = Field(0.15, ge=0, le=1, description="kitti: maximum truncation (1 keeps all)")
     kitti_max_occlusion: int = Field(0, ge=0, le=3, description="kitti: maximum occlusion level (3 keeps all)")
@@ -100,7 +104,8 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     return finish_stage(ws, STAGE, {"base": base.model_dump(), STAGE: cfg.model_dump()}, result, started)
 
 
-def _sources(spec: str, category: str, count: int, seed: int, max_faces: int, key: str):
+def _sources(spec: str, category: str, count: int, seed: int, max_faces: int, key: str,
+             decimation: str = "cluster"):
     """A split's source shapes: procedural ones of seeds ``seed + i``, or the meshes of a folder, or of a
     comma-separated list of mesh files and folders (e.g. some of a category's CAD models)."""
     from meshpose.synth import load_mesh_folder, make_shape
@@ -112,7 +117,7 @@ def _sources(spec: str, category: str, count: int, seed: int, max_faces: int, ke
         path = Path(part).expanduser()
         if not path.exists():
             raise ConfigError(f"prepare.{key} = {spec!r}: {path} is neither a folder of meshes nor a mesh file")
-        shapes += load_mesh_folder(path, category=category, max_faces=max_faces)
+        shapes += load_mesh_folder(path, category=category, max_faces=max_faces, decimation=decimation)
     return shapes
 
 
@@ -166,7 +171,7 @@ def _run_synthetic(cfg: Config, base: BaseConfig, ws: Workspace) -> StageResult:
         offset, stream = SPLITS[split]
         world = world_settings(cfg, cfg.test_occlusion if split != "train" else 0)
         sources = _sources(folders[split], base.category, max(n, 1), base.seed * 100_003 + offset, cfg.max_faces,
-                           f"{split}_shapes")
+                           f"{split}_shapes", cfg.decimation)
         shapes = split_instances(sources, n, base.category, world, (base.seed, stream))
         others = [prior_shape(base.category, CLUTTER_SEED + k, world) for k in range(3)] if bg == "clutter" else []
         distinct = len({id(s) for s in shapes})

@@ -3,12 +3,19 @@
 The meshes are assumed to be in the PASCAL3D+ CAD frame already (z up, front towards −y): they are only
 centred (bounding box at the origin) and scaled (longest extent 1), never rotated.
 
-Decimation: trimesh's ``simplify_quadric_decimation`` needs the optional ``fast_simplification`` package;
-when it is missing (as in this project's environment) the mesh is simplified by *vertex clustering*: the
-vertices are snapped to a cubic grid, the vertices in one cell are merged into their mean, and collapsed or
-duplicated faces are dropped; the cell is grown until at most ``max_faces`` faces remain. Clustering keeps
-the silhouette at the grid resolution but not the topology (it can make non-manifold edges), which is fine
-for rendering silhouettes and shading.
+Decimation, one of two (``decimation``):
+
+* ``"cluster"`` (the default) — *vertex clustering*: the vertices are snapped to a cubic grid, the vertices in
+  one cell are merged into their mean, and collapsed or duplicated faces are dropped; the cell is grown until at
+  most ``max_faces`` faces remain. It keeps the silhouette at the grid resolution, not the topology.
+* ``"quadric"`` — trimesh's ``simplify_quadric_decimation`` (the ``fast-simplification`` package). When it
+  cannot reach ``max_faces`` (open, disconnected triangle soups stop it early) the loader says so in its log and
+  clusters instead.
+
+Measured on the PASCAL3D+ CAD models (``benchmarks/bench_decimation.py``, BENCHMARKS.md "Mesh decimation"):
+those files are triangle soups, and on 9 of the 10 files above 2,000 faces quadric decimation keeps the
+silhouettes worse (mean IoU against the full mesh 0.72–0.99 against clustering's 0.91–1.00), often stops above
+the budget, and leaves more non-manifold edges; so clustering stays the default.
 
 Colours (an assumption, not data): the source materials/textures are ignored. Every face gets one uniform
 body colour, and faces whose centroid lies in the front part of the object (y < −0.35, i.e. the front
@@ -19,29 +26,37 @@ pose-estimation method without inventing detailed textures.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import trimesh
 
 from meshpose.synth.shapes import Shape, normalize_to_object_frame
 
-__all__ = ["MESH_SUFFIXES", "load_mesh_folder", "load_mesh_file", "decimate_by_vertex_clustering",
+__all__ = ["MESH_SUFFIXES", "DECIMATIONS", "load_mesh_folder", "load_mesh_file", "read_triangles", "decimate",
+           "decimate_by_vertex_clustering",
            "front_tinted_face_colors"]
 
 MESH_SUFFIXES = (".off", ".obj", ".ply", ".glb", ".gltf", ".stl")
+DECIMATIONS = ("cluster", "quadric")
+Decimation = Literal["cluster", "quadric"]
+_log = logging.getLogger(__name__)
 BODY_COLOR = (0.62, 0.63, 0.66)
 FRONT_TINT = 0.45
 FRONT_Y = -0.35
 
 
-def load_mesh_folder(path, category: str | None = None, max_faces: int = 2000) -> list[Shape]:
+def load_mesh_folder(path, category: str | None = None, max_faces: int = 2000,
+                     decimation: Decimation = "cluster") -> list[Shape]:
     """Every mesh file directly inside ``path`` (sorted by name), normalised, decimated and coloured.
 
     Args:
         path: a folder (non-recursive) or a single mesh file.
         category: the category of the shapes; default: the folder's name.
         max_faces: the most faces a returned shape has.
+        decimation: 'cluster' or 'quadric' (see the module's docstring).
     Returns:
         list of Shape (vertices (V, 3) float32 object frame, unit longest extent; faces (F ≤ max_faces, 3) int64).
     Raises:
@@ -55,22 +70,24 @@ def load_mesh_folder(path, category: str | None = None, max_faces: int = 2000) -
     if not files:
         raise ValueError(f"no mesh files ({', '.join(MESH_SUFFIXES)}) in {path}")
     category = category or (path.parent.name if path.is_file() else path.name)
-    return [load_mesh_file(f, category, max_faces) for f in files]
+    return [load_mesh_file(f, category, max_faces, decimation) for f in files]
 
 
-def load_mesh_file(file, category: str, max_faces: int = 2000) -> Shape:
+def load_mesh_file(file, category: str, max_faces: int = 2000, decimation: Decimation = "cluster") -> Shape:
     """One mesh file as a Shape named after the file stem (see :func:`load_mesh_folder`)."""
     file = Path(file)
-    vertices, faces = _read_triangles(file)
+    if decimation not in DECIMATIONS:
+        raise ValueError(f"decimation must be one of {DECIMATIONS}, got {decimation!r}")
+    vertices, faces = read_triangles(file)
     vertices = normalize_to_object_frame(vertices)
     if len(faces) > max_faces:
-        vertices, faces = _decimate(vertices, faces, max_faces)
+        vertices, faces = decimate(vertices, faces, max_faces, decimation, where=str(file))
         vertices = normalize_to_object_frame(vertices)
     return Shape(name=file.stem, category=category, vertices=vertices, faces=faces,
                  face_colors=front_tinted_face_colors(vertices, faces))
 
 
-def _read_triangles(file: Path) -> tuple[np.ndarray, np.ndarray]:
+def read_triangles(file: Path) -> tuple[np.ndarray, np.ndarray]:
     """(V, 3) float64 vertices and (F, 3) int64 faces of a file; a scene's geometries are concatenated."""
     try:
         loaded = trimesh.load(file, force="mesh")
@@ -86,14 +103,16 @@ def _read_triangles(file: Path) -> tuple[np.ndarray, np.ndarray]:
     return vertices, faces
 
 
-def _decimate(vertices: np.ndarray, faces: np.ndarray, max_faces: int) -> tuple[np.ndarray, np.ndarray]:
-    mesh = trimesh.Trimesh(vertices, faces, process=False)
-    try:
-        simple = mesh.simplify_quadric_decimation(face_count=max_faces)
+def decimate(vertices: np.ndarray, faces: np.ndarray, max_faces: int, decimation: Decimation = "cluster",
+             where: str = "mesh") -> tuple[np.ndarray, np.ndarray]:
+    """(V, 3) float, (F, 3) int → at most ``max_faces`` faces by ``decimation`` ('quadric' falls back to
+    clustering, logged with ``where``, when it cannot reach the budget). Returns float64 and int64 arrays."""
+    if decimation == "quadric":
+        simple = trimesh.Trimesh(vertices, faces, process=False).simplify_quadric_decimation(face_count=max_faces)
         if 0 < len(simple.faces) <= max_faces:
-            return np.asarray(simple.vertices), np.asarray(simple.faces, np.int64)
-    except ImportError:  # needs the optional fast_simplification package
-        pass
+            return np.asarray(simple.vertices, np.float64), np.asarray(simple.faces, np.int64)
+        _log.warning("%s: quadric decimation stopped at %d faces (> %d); decimated by vertex clustering instead",
+                     where, len(simple.faces), max_faces)
     return decimate_by_vertex_clustering(vertices, faces, max_faces)
 
 

@@ -62,8 +62,9 @@ def test_no_rotation_is_applied(tmp_path):
     assert s.category == "bus"
 
 
-def test_decimation_keeps_at_most_max_faces_and_the_shape(folder):
-    sphere = load_mesh_folder(folder, max_faces=300)[1]
+@pytest.mark.parametrize("decimation", ["cluster", "quadric"])
+def test_decimation_keeps_at_most_max_faces_and_the_shape(folder, decimation):
+    sphere = load_mesh_folder(folder, max_faces=300, decimation=decimation)[1]
     assert 50 < sphere.num_faces <= 300
     np.testing.assert_allclose(np.ptp(sphere.vertices, axis=0), [0.5, 1.0, 0.5], atol=0.05)
     # still an ellipsoid with semi-axes (0.25, 0.5, 0.25): the vertices lie near its surface
@@ -71,6 +72,28 @@ def test_decimation_keeps_at_most_max_faces_and_the_shape(folder):
     assert np.all(np.abs(r - 1) < 0.15)
     undecimated = load_mesh_folder(folder, max_faces=2000)[1]
     assert undecimated.num_faces == 1280
+
+
+def test_quadric_decimation_keeps_a_closed_surface_closed(folder, caplog):
+    """On a closed, manifold mesh quadric decimation reaches the budget itself (no fallback logged) and the
+    result is still watertight; clustering's vertex merging gives no such promise."""
+    sphere = load_mesh_folder(folder, max_faces=300, decimation="quadric")[1]
+    assert "vertex clustering instead" not in caplog.text
+    assert trimesh.Trimesh(sphere.vertices, sphere.faces).is_watertight
+
+
+def test_quadric_that_misses_the_budget_falls_back_and_says_so(folder, caplog, monkeypatch):
+    """Quadric decimation can stop above the budget (it does on the PASCAL3D+ CAD soups, BENCHMARKS.md): the
+    loader then clusters and names the file in its log."""
+    monkeypatch.setattr(trimesh.Trimesh, "simplify_quadric_decimation", lambda self, **kw: self)
+    sphere = load_mesh_folder(folder, max_faces=300, decimation="quadric")[1]
+    assert sphere.num_faces <= 300
+    assert "b_sphere.obj: quadric decimation stopped at 1280 faces (> 300)" in caplog.text
+
+
+def test_an_unknown_decimation_is_refused(folder):
+    with pytest.raises(ValueError, match="decimation must be one of"):
+        load_mesh_folder(folder, decimation="fast")
 
 
 def test_front_faces_are_darker(folder):
