@@ -25,8 +25,9 @@ $(VENV)/.installed-dev: $(VENV)/.installed
 run: $(VENV)/.installed
 	$(VENV)/bin/pipeline run
 
+# Two workers, a test file per worker at a time (module fixtures built once): 6.5 min instead of 9.6 on 2 cores.
 test: $(VENV)/.installed-dev
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2 --dist loadfile
 
 lint: $(VENV)/.installed-dev
 	$(VENV)/bin/ruff check .

@@ -67,7 +67,7 @@ VALID: dict[type[BaseModel], dict] = {
     Rejected: dict(item_id="img_0002", reason="truncated JPEG", path="data/img_0002.jpg"),
 }
 # JSON documents (nested models): not Parquet tables, tested in test_schemas_manifest.py.
-JSON_MODELS = {Metrics, StageManifest}
+JSON_MODELS = [Metrics, StageManifest]   # a list: collection order must not depend on hashing (pytest-xdist)
 MODELS = list(VALID)
 
 
@@ -82,7 +82,7 @@ def test_catalogue_covers_every_model():
         for obj in vars(mod).values():
             if inspect.isclass(obj) and issubclass(obj, BaseModel) and obj.__module__ == mod.__name__:
                 found.add(obj)
-    assert found == set(VALID) | JSON_MODELS
+    assert found == set(VALID) | set(JSON_MODELS)
 
 
 @pytest.mark.parametrize("model", JSON_MODELS, ids=_ids(JSON_MODELS))
