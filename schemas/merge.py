@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import ClassVar
 
+import numpy as np
 from pydantic import BaseModel, Field
 
 from schemas.common import ObjectId, Rotation9
-from schemas.npz import ArraySpec, NpzSpec
+from schemas.io import ArtifactError
+from schemas.npz import ArraySpec, NpzSpec, read_npz, write_npz
 
 
 class AlignmentRow(BaseModel):
@@ -29,3 +32,21 @@ CATEGORY_MESH_NPZ = NpzSpec("category neural mesh", {
     "features": ArraySpec("float32", ("K", "D"), "unit-norm merged vertex features"),
     "clutter": ArraySpec("float32", (None, "D"), "background (clutter) features seen in training"),
 })
+
+
+def write_category_mesh(path: str | Path, vertices, faces, features, clutter=None) -> None:
+    """Write a category mesh (``CATEGORY_MESH_NPZ``) atomically: vertices (K, 3), faces (F, 3), unit features
+    (K, d), clutter (C, d) (None → none), cast to the spec's dtypes."""
+    d = int(np.asarray(features).shape[-1])
+    clutter = np.zeros((0, d), np.float32) if clutter is None else np.asarray(clutter, np.float32)
+    write_npz(path, {"vertices": np.asarray(vertices, np.float32), "faces": np.asarray(faces, np.int64),
+                     "features": np.asarray(features, np.float32), "clutter": clutter}, CATEGORY_MESH_NPZ)
+
+
+def read_category_mesh(path: str | Path, d: int) -> dict[str, np.ndarray]:
+    """Read a category mesh whose features must have dimension ``d`` (its encoder's); ArtifactError naming the
+    file otherwise."""
+    mesh = read_npz(path, CATEGORY_MESH_NPZ)
+    if mesh["features"].shape[-1] != d:
+        raise ArtifactError(f"{path}: features have d = {mesh['features'].shape[-1]}, the encoder outputs d = {d}")
+    return mesh

@@ -20,8 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from meshpose.backends.onnx_export import DYNAMO_MIN_OPSET, export_onnx
-from meshpose.inference.gather import to_numpy
+from meshpose.backends.onnx_export import DYNAMO_MIN_OPSET, export_onnx, written_opset
 from meshpose.inference.search import COARSE_STEP_DEG, COARSE_VERTICES, SearchTables
 from meshpose.model.camera import VirtualCamera
 from schemas.estimator import (
@@ -33,7 +32,7 @@ from schemas.estimator import (
     SearchTablesInfo,
 )
 from schemas.io import ArtifactError, atomic_path, atomic_write_text
-from schemas.merge import CATEGORY_MESH_NPZ
+from schemas.merge import read_category_mesh, write_category_mesh
 from schemas.model import MESH_FILE, ModelSettings
 from schemas.npz import read_npz, write_npz
 
@@ -177,11 +176,8 @@ def load_exported_model(folder: str | Path, providers=None) -> ExportedModel:
     folder = Path(folder)
     manifest = _read_manifest(folder)
     s = manifest.settings
-    mesh = read_npz(folder / MESH_FILE, CATEGORY_MESH_NPZ)
+    mesh = read_category_mesh(folder / MESH_FILE, s.d)
     g = read_npz(folder / POSE_GRID_FILE, POSE_GRID_NPZ)
-    if mesh["features"].shape[-1] != s.d:
-        raise ArtifactError(f"{folder / MESH_FILE}: features have d = {mesh['features'].shape[-1]}, the encoder "
-                            f"outputs d = {s.d}")
     if len(g["vertices"]) != len(mesh["vertices"]):
         raise ArtifactError(f"{folder / POSE_GRID_FILE}: tables for {len(g['vertices'])} vertices, the mesh has "
                             f"{len(mesh['vertices'])}")
@@ -229,17 +225,14 @@ def export_estimator(model_dir: str | Path, target: str | Path, search=None, ops
                                {"images": {0: "batch"}, "features": {0: "batch"}}, opset)
     grid = model.pose_grid(*search.grid_axes())
     tables = grid.search_tables(model.vertices, (int(h), int(w)), "numpy", COARSE_STEP_DEG, COARSE_VERTICES)
-    arrays = {k: to_numpy(getattr(tables, k)) for k in SearchTables.ARRAYS}
-    arrays["coarse_index"] = arrays["coarse_index"].astype(np.int64)
-    arrays["coarse_count"] = arrays["coarse_count"].astype(np.float32)
+    arrays = {k: getattr(tables, k) for k in SearchTables.ARRAYS}      # numpy already; write_npz checks dtypes
     az, el, th = grid.axes_deg
     write_npz(target / POSE_GRID_FILE, {"angles": grid.angles, "rotations": grid.rotations, "azimuth_deg": az,
                                         "elevation_deg": el, "theta_deg": th, **arrays}, POSE_GRID_NPZ)
-    write_npz(target / MESH_FILE, {"vertices": model.vertices, "faces": model.faces, "features": model.features,
-                                   "clutter": model.clutter}, CATEGORY_MESH_NPZ)
+    write_category_mesh(target / MESH_FILE, model.vertices, model.faces, model.features, model.clutter)
     manifest = EstimatorManifest(
         versions={"meshpose": _version("meshpose"), "torch": torch.__version__,
-                  "onnx_opset": str(_opset_of(target / ENCODER_ONNX))},
+                  "onnx_opset": str(written_opset(opset, exporter))},
         exporter=exporter, category=model.settings.category,
         frame=model.settings.frame, settings=model.settings, input=_INPUT, normalisation=_NORMALISATION,
         search=search.model_dump(mode="json"),
@@ -249,17 +242,6 @@ def export_estimator(model_dir: str | Path, target: str | Path, search=None, ops
         source=str(source))
     atomic_write_text(target / ESTIMATOR_MANIFEST, json.dumps(manifest.model_dump(mode="json"), indent=2) + "\n")
     return target / ESTIMATOR_MANIFEST
-
-
-def _opset_of(path: Path) -> int:
-    """The default-domain opset an ONNX file was written with (read from the session's model metadata is not
-    possible; parse the file's opset_import with onnx when installed, else 0)."""
-    try:
-        import onnx
-    except ImportError:
-        return 0
-    model = onnx.load(str(path), load_external_data=False)
-    return next((int(o.version) for o in model.opset_import if o.domain in ("", "ai.onnx")), 0)
 
 
 def _version(package: str) -> str:

@@ -16,9 +16,8 @@ import torch
 
 from meshpose.checkpoints import read_checkpoint, write_checkpoint
 from meshpose.model.camera import VirtualCamera
-from schemas.merge import CATEGORY_MESH_NPZ
+from schemas.merge import read_category_mesh, write_category_mesh
 from schemas.model import ENCODER_FILE, MESH_FILE, ModelSettings, is_model_folder
-from schemas.npz import read_npz, write_npz
 from schemas.parquet import ArtifactError
 
 __all__ = ["CategoryModel", "save_encoder", "load_encoder", "save_category_model", "load_category_model",
@@ -97,11 +96,7 @@ def save_category_model(folder: Path, encoder: torch.nn.Module, settings: ModelS
     """Write a model folder (``encoder.pt``, ``category_mesh.npz``); returns the two paths."""
     folder = Path(folder)
     save_encoder(folder / ENCODER_FILE, encoder, settings)
-    d = int(np.asarray(features).shape[-1])
-    clutter = np.zeros((0, d), np.float32) if clutter is None else np.asarray(clutter, np.float32)
-    write_npz(folder / MESH_FILE, {"vertices": np.asarray(vertices, np.float32), "faces": np.asarray(faces, np.int64),
-                                   "features": np.asarray(features, np.float32), "clutter": clutter},
-              CATEGORY_MESH_NPZ)
+    write_category_mesh(folder / MESH_FILE, vertices, faces, features, clutter)
     return [folder / ENCODER_FILE, folder / MESH_FILE]
 
 
@@ -109,9 +104,6 @@ def load_category_model(folder: Path, device: str | torch.device = "cpu") -> Cat
     """Read a model folder; raises ArtifactError naming the file that is missing or wrong."""
     folder = Path(folder)
     encoder, settings = load_encoder(folder / ENCODER_FILE, device)
-    mesh = read_npz(folder / MESH_FILE, CATEGORY_MESH_NPZ)
-    if mesh["features"].shape[-1] != settings.d:
-        raise ArtifactError(f"{folder / MESH_FILE}: features have d = {mesh['features'].shape[-1]}, the encoder "
-                            f"outputs d = {settings.d}")
+    mesh = read_category_mesh(folder / MESH_FILE, settings.d)
     return CategoryModel(encoder, settings, mesh["vertices"], mesh["faces"], mesh["features"], mesh["clutter"],
                          folder)
