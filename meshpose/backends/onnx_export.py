@@ -14,10 +14,15 @@ import logging
 import warnings
 from pathlib import Path
 
-__all__ = ["DYNAMO_MIN_OPSET", "export_onnx"]
+__all__ = ["DYNAMO_MIN_OPSET", "export_onnx", "written_opset"]
 
 DYNAMO_MIN_OPSET = 18
 _log = logging.getLogger(__name__)
+
+
+def written_opset(opset: int, exporter: str) -> int:
+    """The opset :func:`export_onnx` wrote when asked for ``opset`` and it reports ``exporter``."""
+    return max(opset, DYNAMO_MIN_OPSET) if exporter == "dynamo" else opset
 
 
 def export_onnx(module, args: tuple, path: str | Path, inputs: list[str], outputs: list[str],
@@ -55,7 +60,7 @@ def export_onnx(module, args: tuple, path: str | Path, inputs: list[str], output
                 with warnings.catch_warnings(), torch.no_grad():
                     warnings.simplefilter("ignore")
                     torch.onnx.export(module, args, str(path), input_names=inputs, output_names=outputs,
-                                      dynamic_axes=dynamic_axes, opset_version=max(opset, DYNAMO_MIN_OPSET),
+                                      dynamic_axes=dynamic_axes, opset_version=written_opset(opset, "dynamo"),
                                       dynamo=True, external_data=external_data, verbose=False)
                 return "dynamo"
             except Exception as exc:  # any failure of the new exporter: fall back, and say why

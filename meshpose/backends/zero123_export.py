@@ -21,7 +21,7 @@ import json
 import shutil
 from pathlib import Path
 
-from meshpose.backends.onnx_export import DYNAMO_MIN_OPSET, export_onnx
+from meshpose.backends.onnx_export import DYNAMO_MIN_OPSET, export_onnx, written_opset
 
 __all__ = ["export_zero123", "load_cc_projection", "main", "ZERO123_DDIM_CONFIG"]
 
@@ -125,10 +125,12 @@ def export_zero123(diffusers_dir: str | Path, onnx_dir: str | Path, opset: int =
             return self.unet(sample, timestep, encoder_hidden_states=encoder_hidden_states, return_dict=False)[0]
 
     exporters: dict[str, str] = {}
+    opsets: set[int] = set()
 
     def _export(module, args, path: Path, inputs, outputs, dynamic_axes, opset):
         exporters[path.parent.name] = export_onnx(module, args, path, inputs, outputs, dynamic_axes, opset,
                                                   external_data=True)
+        opsets.add(written_opset(opset, exporters[path.parent.name]))
 
     clip = CLIPVisionModelWithProjection.from_pretrained(str(src / "image_encoder")).float().eval()
     size = clip.config.image_size
@@ -167,7 +169,8 @@ def export_zero123(diffusers_dir: str | Path, onnx_dir: str | Path, opset: int =
         shutil.copyfile(sched, dst / "scheduler/scheduler_config.json")
     else:
         (dst / "scheduler/scheduler_config.json").write_text(json.dumps(ZERO123_DDIM_CONFIG, indent=2))
-    (dst / "export.json").write_text(json.dumps({"exporters": exporters, "opset": opset}, indent=2) + "\n")
+    # the opset written (dynamo raises the one asked for to DYNAMO_MIN_OPSET), the lowest when exporters differ
+    (dst / "export.json").write_text(json.dumps({"exporters": exporters, "opset": min(opsets)}, indent=2) + "\n")
     return dst
 
 
