@@ -36,7 +36,7 @@ def estimator(
     from meshpose.inference.exported import export_estimator
     from meshpose.inference.predictor import resolve_model_dir
     from pipeline.predict import search_settings_of
-    from schemas.parquet import ArtifactError
+    from schemas.io import ArtifactError
 
     try:
         folder = resolve_model_dir(source)

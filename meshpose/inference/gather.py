@@ -84,12 +84,12 @@ def padded_similarity(feature_map, features, clutter_features=None, background_w
     return S
 
 
-def _like(values, reference):
-    """``values`` as a float32 array of ``reference``'s library and device."""
+def _like(values, reference, dtype=None):
+    """``values`` as an array of ``reference``'s library and device, in ``dtype`` (default: ``reference``'s)."""
     xp = array_namespace(reference)
     if not is_torch_array(reference):
         values = to_numpy(values)
-    return xp.asarray(values, dtype=reference.dtype, device=device(reference))
+    return xp.asarray(values, dtype=reference.dtype if dtype is None else dtype, device=device(reference))
 
 
 class GatherScorer:
@@ -122,8 +122,7 @@ class GatherScorer:
         dev = device(self.flat)
         rows = xp.arange(V.shape[0], dtype=xp.int64, device=dev)
         if vertex_index is not None:          # score with these vertices only (rows of ``flat`` stay vertex k's)
-            rows = xp.asarray(to_numpy(vertex_index) if not is_torch_array(self.flat) else vertex_index,
-                              dtype=xp.int64, device=dev)
+            rows = _like(vertex_index, self.flat, xp.int64)
             V, N = xp.take(V, rows, axis=0), xp.take(N, rows, axis=0)
         self.K = V.shape[0]
         self.VN = xp.concat([V, N]).T                                               # (3, 2K)

@@ -154,7 +154,12 @@ class PoseGrid:
         device and setting (see :class:`SearchTables`). ``vertices`` (K, 3): the ones the grid was built for;
         ``device``: a torch device, or ``"numpy"`` for numpy arrays (to search numpy feature maps)."""
         as_numpy = isinstance(device, str) and device == "numpy"
-        device = torch.device("cpu" if as_numpy else device) if as_numpy or device is not None else self.grid_kp.device
+        if as_numpy:
+            device = torch.device("cpu")              # built with torch, then converted
+        elif device is None:
+            device = self.grid_kp.device
+        else:
+            device = torch.device(device)
         h, w = int(feature_hw[0]), int(feature_hw[1])
         key = (h, w, "numpy" if as_numpy else str(device), float(coarse_step_deg), int(coarse_vertices))
         tables = self._tables.get(key)

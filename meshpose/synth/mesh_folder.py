@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 import trimesh
@@ -40,8 +40,8 @@ __all__ = ["MESH_SUFFIXES", "DECIMATIONS", "load_mesh_folder", "load_mesh_file",
            "front_tinted_face_colors"]
 
 MESH_SUFFIXES = (".off", ".obj", ".ply", ".glb", ".gltf", ".stl")
-DECIMATIONS = ("cluster", "quadric")
 Decimation = Literal["cluster", "quadric"]
+DECIMATIONS = get_args(Decimation)
 _log = logging.getLogger(__name__)
 BODY_COLOR = (0.62, 0.63, 0.66)
 FRONT_TINT = 0.45
