@@ -17,9 +17,9 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e .
 	touch $@
 
-# The tests also exercise the Zero-1-to-3 exporter, so they need the `export` extra (diffusers, transformers).
+# The tests also exercise the Zero-1-to-3 exporter and the Ray executor: the `export` and `ray` extras.
 $(VENV)/.installed-dev: $(VENV)/.installed
-	$(PY) -m pip install -q -e '.[dev,export]'
+	$(PY) -m pip install -q -e '.[dev,export,ray]'
 	touch $@
 
 run: $(VENV)/.installed
@@ -33,4 +33,4 @@ lint: $(VENV)/.installed-dev
 	$(VENV)/bin/ruff check .
 
 clean:
-	rm -rf artifacts/*/ dvc.lock
+	rm -rf artifacts/*/ artifacts/.resume dvc.lock

@@ -38,6 +38,7 @@ stages:
     - schemas/prepare.py
     - stages/__init__.py
     - stages/base.py
+    - stages/executor.py
     - stages/prepare.py
     - stages/prepare_datasets.py
     - stages/registry.py
@@ -45,9 +46,7 @@ stages:
     - base
     - prepare
     outs:
-    - artifacts/prepare:
-        persist: true
-        cache: false
+    - artifacts/prepare
   segment:
     desc: segment each object and crop it centred on white
     cmd: pipeline stage segment
@@ -71,15 +70,14 @@ stages:
     - schemas/segment.py
     - stages/__init__.py
     - stages/base.py
+    - stages/executor.py
     - stages/registry.py
     - stages/segment.py
     params:
     - base
     - segment
     outs:
-    - artifacts/segment:
-        persist: true
-        cache: false
+    - artifacts/segment
   generate:
     desc: novel views per object (Zero-1-to-3 ONNX or the emulator)
     cmd: pipeline stage generate
@@ -122,15 +120,14 @@ stages:
     - stages/catalog/__init__.py
     - stages/catalog/images.py
     - stages/catalog/truth.py
+    - stages/executor.py
     - stages/generate.py
     - stages/registry.py
     params:
     - base
     - generate
     outs:
-    - artifacts/generate:
-        persist: true
-        cache: false
+    - artifacts/generate
   superres:
     desc: upsample the view sets (Real-ESRGAN ONNX or Lanczos)
     cmd: pipeline stage superres
@@ -151,15 +148,14 @@ stages:
     - schemas/parquet.py
     - stages/__init__.py
     - stages/base.py
+    - stages/executor.py
     - stages/registry.py
     - stages/superres.py
     params:
     - base
     - superres
     outs:
-    - artifacts/superres:
-        persist: true
-        cache: false
+    - artifacts/superres
   train:
     desc: one neural mesh per instance with a shared contrastive encoder
     cmd: pipeline stage train
@@ -219,15 +215,14 @@ stages:
     - stages/catalog/images.py
     - stages/catalog/training_views.py
     - stages/catalog/views.py
+    - stages/executor.py
     - stages/registry.py
     - stages/train.py
     params:
     - base
     - train
     outs:
-    - artifacts/train:
-        persist: true
-        cache: false
+    - artifacts/train
   merge:
     desc: align and merge the instance meshes into one category model
     cmd: pipeline stage merge
@@ -289,6 +284,7 @@ stages:
     - stages/catalog/models.py
     - stages/catalog/training_views.py
     - stages/catalog/views.py
+    - stages/executor.py
     - stages/merge.py
     - stages/registry.py
     params:
@@ -296,9 +292,7 @@ stages:
     - train
     - merge
     outs:
-    - artifacts/merge:
-        persist: true
-        cache: false
+    - artifacts/merge
   upper_bound:
     desc: 'the same training on exact views with true poses: the bound of every result'
     cmd: pipeline stage upper_bound
@@ -361,6 +355,7 @@ stages:
     - stages/catalog/images.py
     - stages/catalog/truth.py
     - stages/catalog/views.py
+    - stages/executor.py
     - stages/registry.py
     - stages/upper_bound.py
     params:
@@ -368,9 +363,7 @@ stages:
     - train
     - upper_bound
     outs:
-    - artifacts/upper_bound:
-        persist: true
-        cache: false
+    - artifacts/upper_bound
   evaluate:
     desc: render-and-compare pose estimation on the test split, each protocol's model scored
     cmd: pipeline stage evaluate
@@ -439,14 +432,13 @@ stages:
     - stages/catalog/test_split.py
     - stages/evaluate.py
     - stages/evaluate_report.py
+    - stages/executor.py
     - stages/registry.py
     params:
     - base
     - evaluate
     outs:
-    - artifacts/evaluate:
-        persist: true
-        cache: false
+    - artifacts/evaluate
     metrics:
     - artifacts/metrics.json:
         cache: false

@@ -7,6 +7,10 @@ base:
   category: car
   device: auto
   threads: 0
+executor:
+  kind: local
+  ray_address: null
+  actors: 0
 prepare:
   source: synthetic
   root: null

@@ -230,7 +230,7 @@ def stage_cmd(
     _print_manifest(name, root, manifest if isinstance(manifest, StageManifest) else None)
 
 
-@app.command(short_help="make a self-contained workspace (DVC without git)")
+@app.command(short_help="make a self-contained workspace (a git repository with DVC)")
 @guarded
 def init(
     directory: Annotated[Path, typer.Argument(help="workspace folder to create (may exist)", file_okay=False)],
@@ -238,8 +238,12 @@ def init(
         metavar="PRESET", help=f"preset for params.yaml ({PRESET_NAMES})")] = DEFAULT_PRESET,
     set_: SetOpt = None,
     force: Annotated[bool, typer.Option("--force", help="overwrite an existing params.yaml")] = False,
+    git: Annotated[bool, typer.Option("--git/--no-git", help="make the workspace a git repository, so `dvc exp "
+                                                             "run` / `dvc exp show` work (--no-git: DVC alone)")]
+    = True,
 ) -> None:
-    """Make a self-contained workspace: params.yaml, dvc.yaml, DVC initialised without git."""
+    """Make a self-contained workspace: params.yaml, dvc.yaml, DVC initialised in a git repository (a first
+    commit holds the set-up), so DVC's experiments, metrics diffs and remotes work in it."""
     from pipeline import dvc_driver
     from pipeline.dvc_graph import flavour_of, write_dvc_yaml
     from pipeline.params import PARAMS_FILE, resolve_params, write_params
@@ -256,9 +260,10 @@ def init(
     flavour = flavour_of(root)
     write_dvc_yaml(root, flavour)
     console.print(f"wrote {escape(str(root / 'dvc.yaml'))} ({flavour} flavour)")
-    if dvc_driver.init(root):
-        console.print("initialised DVC (no git, analytics off)")
-    console.print(f"next: cd {escape(str(root))} && pipeline run")
+    if dvc_driver.init(root, git=git):
+        console.print("initialised DVC (" + ("in a git repository" if git else "no git") + ", analytics off)")
+    console.print(f"next: cd {escape(str(root))} && pipeline run"
+                  + ("   (or: dvc exp run -S train.epochs=3; dvc exp show)" if git else ""))
 
 
 @app.command(short_help="print the stage graph")

@@ -2,7 +2,9 @@
 
 DVC never touches the network here: ``DVC_NO_ANALYTICS=1`` and ``DVC_STUDIO_OFFLINE=1`` are set before dvc
 is imported, and every DVC config we create has ``core.analytics false`` and ``core.autostage false``.
-Workspaces are initialised without git (``no_scm``).
+A ``pipeline init`` workspace is a git repository (unless ``--no-git``), so DVC's experiments work in it
+(``dvc exp run -S train.lr=…``, ``dvc exp show``, ``dvc metrics diff``); the repository root keeps DVC without
+git (``no_scm``): its git history is the code's, not the runs'.
 
 The DVC stages run ``pipeline stage <name>``, found first in this interpreter's bin folder; when there is
 none (a source checkout that was not pip-installed), a small shim under ``.dvc/tmp/pipeline-bin/`` runs
@@ -132,28 +134,81 @@ def configure(root: str | Path) -> None:
 
 
 def ensure_dvcignore(root: Path) -> None:
-    path = root / ".dvcignore"
+    _ensure_lines(root / ".dvcignore", DVCIGNORE_LINES)
+
+
+def _ensure_lines(path: Path, lines: tuple[str, ...]) -> None:
+    """Append the ``lines`` a text file lacks."""
     text = path.read_text() if path.is_file() else ""
-    missing = [line for line in DVCIGNORE_LINES if line not in text.splitlines()]
+    missing = [line for line in lines if line not in text.splitlines()]
     if missing:
         sep = "" if not text or text.endswith("\n") else "\n"
         path.write_text(text + sep + "\n".join(missing) + "\n")
 
 
-def init(root: str | Path) -> bool:
-    """``dvc init --no-scm`` when ``root`` has no ``.dvc`` yet, then the offline config. Returns whether DVC
-    was initialised now."""
+GITIGNORE_LINES = (
+    "# pipeline: the per-object resume store (kept out of git and of DVC's outputs) and the inspect output",
+    "/artifacts/.resume/",
+    "/artifacts/inspect/",
+)
+# The identity of the workspace's commits when git has none configured (git refuses to commit without one).
+FALLBACK_IDENTITY = {"user.name": "pipeline workspace", "user.email": "pipeline@example.invalid"}
+
+
+def init(root: str | Path, git: bool = False) -> bool:
+    """DVC in ``root`` when it has no ``.dvc`` yet, then the offline config. With ``git``: ``root`` becomes a git
+    repository (``git init`` unless it is one) with DVC's files, params.yaml and dvc.yaml in a first commit;
+    without it ``dvc init --no-scm``. Returns whether DVC was initialised now."""
     root = Path(root)
     created = False
+    if git and not (root / ".git").exists():
+        _git(root, "init", "-q")
     with _environ(OFFLINE_ENV), _dvc_streams(), contextlib.chdir(root):
         if not is_initialised(root):
             from dvc.repo import Repo
 
-            Repo.init(str(root), no_scm=True).close()
+            Repo.init(str(root), no_scm=not git).close()
             created = True
         configure(root)
         ensure_dvcignore(root)
+    if git:
+        _ensure_lines(root / ".gitignore", GITIGNORE_LINES)
+        _first_commit(root)
     return created
+
+
+def _git(root: Path, *args: str) -> str:
+    import subprocess
+
+    try:
+        proc = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True)
+    except FileNotFoundError:
+        raise DvcError("git is not installed: install it, or make the workspace with `pipeline init --no-git`") \
+            from None
+    if proc.returncode != 0:
+        raise DvcError(f"git {' '.join(args)} failed in {root}: {proc.stderr.strip() or proc.stdout.strip()}")
+    return proc.stdout
+
+
+def _first_commit(root: Path) -> None:
+    """Commit the workspace's set-up files, once (nothing when the repository already has a commit)."""
+    import subprocess
+
+    if subprocess.run(["git", "rev-parse", "--verify", "-q", "HEAD"], cwd=root, capture_output=True).returncode == 0:
+        return
+    for key, value in FALLBACK_IDENTITY.items():
+        if not _git_config(root, key):
+            _git(root, "config", key, value)
+    files = [f for f in (".gitignore", ".dvcignore", ".dvc/config", ".dvc/.gitignore", "params.yaml", "dvc.yaml")
+             if (root / f).is_file()]
+    _git(root, "add", "--", *files)
+    _git(root, "commit", "-q", "-m", "pipeline init: params.yaml, dvc.yaml and DVC's set-up")
+
+
+def _git_config(root: Path, key: str) -> str:
+    import subprocess
+
+    return subprocess.run(["git", "config", key], cwd=root, capture_output=True, text=True).stdout.strip()
 
 
 def _explain(exc: Exception) -> str:

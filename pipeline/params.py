@@ -176,7 +176,8 @@ def load_params(path: str | Path) -> dict[str, Any]:
 
 _HEADER = ("# params.yaml: the stage Configs' defaults <- a preset <- `--set` overrides, written by `pipeline`.\n"
            "# Edit values here or with `pipeline run --set section.key=value`; `pipeline run --preset NAME`\n"
-           "# rebuilds the file from a preset. Each DVC stage tracks `base` and its own section(s).\n")
+           "# rebuilds the file from a preset. Each DVC stage tracks `base` and its own section(s);\n"
+           "# none tracks `executor`, which changes where objects are computed, not what.\n")
 
 
 def dump_params(params: dict, preset: str | None = None, sets: list[str] | tuple[str, ...] = ()) -> str:

@@ -64,8 +64,8 @@ def stage_module(name: str):
 
 
 def sections() -> list[str]:
-    """Every params.yaml section, in order: ``base`` first, then each section a stage reads."""
-    out = ["base"]
+    """Every params.yaml section, in order: ``base`` and ``executor`` first, then each section a stage reads."""
+    out = ["base", "executor"]
     for spec in get_registry().values():
         for section in spec.params:
             if section not in out:
@@ -74,7 +74,8 @@ def sections() -> list[str]:
 
 
 def config_class(section: str):
-    """The pydantic Config of a params section (``base`` → stages.base.BaseConfig, else the stage's Config).
+    """The pydantic Config of a params section (``base`` → stages.base.BaseConfig, ``executor`` →
+    stages.executor.ExecutorConfig, else the stage's Config).
 
     Raises ConfigError for a section that is no stage, or whose Config declares another SECTION (its params
     would be read from the wrong place)."""
@@ -82,6 +83,10 @@ def config_class(section: str):
 
     if section == "base":
         return BaseConfig
+    if section == "executor":
+        from stages.executor import ExecutorConfig
+
+        return ExecutorConfig
     registry = get_registry()
     if section not in registry:
         raise ConfigError(f"params section '{section}' is not a stage name; stages: {', '.join(registry)}")

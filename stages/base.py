@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -22,6 +23,7 @@ Model = TypeVar("Model", bound=BaseModel)
 STAGE_NAMES = ("prepare", "segment", "generate", "superres", "train", "merge", "upper_bound", "evaluate")
 # Stages outside the default DVC graph: the bench's annotated protocols (run with `pipeline stage NAME`).
 OPTIONAL_STAGES = ("few_shot", "supervised")
+RESUME_DIR = ".resume"  # artifacts/.resume/<stage>/: per-object outputs and their done-markers (Workspace.resume_path)
 
 
 class ConfigError(ValueError):
@@ -114,6 +116,13 @@ class Workspace:
     def hidden_dir(self, stage: str) -> Path:
         return self.stage_dir(stage) / "hidden"
 
+    def resume_path(self, published: Path) -> Path:
+        """Where a per-object output under ``artifacts/<stage>/`` is computed and kept with its done-marker:
+        ``artifacts/.resume/<stage>/...``. Outside every DVC output (DVC deletes a stage's folder before rerunning
+        it, and restores it from its cache), so a crashed stage resumes after its finished objects."""
+        return self.root / "artifacts" / RESUME_DIR / Path(published).resolve().relative_to(
+            (self.root / "artifacts").resolve())
+
     def relative(self, path: Path) -> str:
         return Path(path).resolve().relative_to(self.root.resolve()).as_posix()
 
@@ -151,25 +160,33 @@ def parse_shard(shard: str | None) -> tuple[int, int]:
     return i, n
 
 
-def map_objects(stage: str, items: Sequence[Item], key: Callable[[Item], str], output: Callable[[Item], Path],
-                compute: Callable[[Item], Any], cfg_hash: str, shard: tuple[int, int] = (0, 1),
-                description: str = "objects", inputs: Callable[[Item], str] | None = None,
-                ) -> tuple[dict[str, Any], list[str]]:
-    """Run ``compute`` for each item whose output is missing or stale, resuming after a crash.
+def map_objects(ws: Workspace, stage: str, items: Sequence[Item], key: Callable[[Item], str],
+                output: Callable[[Item], Path], make_compute: Callable[[], Callable[[Item, Path], Any]],
+                cfg_hash: str, shard: tuple[int, int] = (0, 1), description: str = "objects",
+                inputs: Callable[[Item], str] | None = None, params: dict[str, Any] | None = None,
+                needs_gpu: bool = False) -> tuple[dict[str, Any], list[str]]:
+    """Compute each item whose output is missing or stale, resuming after a crash; publish every finished one.
 
-    ``compute(item)`` must write ``output(item)`` atomically and return a JSON-able summary (or raise
-    :class:`ItemRejected`). A done-marker ``<output>.done.json`` beside each output records the config hash (with
-    the fingerprint of the stage's code folded in) and the output's sha256; an item is skipped only when both still
-    match, so a half-written, stale or old-code file is never taken as valid. Returns ({key: summary} for every
-    finished item in this shard, [keys of other shards]).
+    ``output(item)`` is the item's file in the stage folder (a DVC output, which DVC deletes before it reruns the
+    stage). The item is computed into its twin in the resume store, :meth:`Workspace.resume_path`, which nothing
+    deletes, and hard-linked (or copied) to ``output(item)``. ``make_compute()`` builds the computation once (a
+    model session, an emulator); ``compute(item, path)`` must write ``path`` atomically and return a JSON-able
+    summary, or raise :class:`ItemRejected`. Where it runs is the ``executor`` section of ``params``
+    (:class:`stages.executor.ExecutorConfig`; in this process without it), with one GPU per Ray actor when
+    ``needs_gpu`` (an ONNX model), the cluster has GPUs and ``base.device`` is not 'cpu'.
+
+    A done-marker ``<stored>.done.json`` beside each stored output records the config hash (with the fingerprint
+    of the stage's code folded in) and the output's sha256; an item is skipped only when both still match, so a
+    half-written, stale or old-code file is never taken as valid. Returns ({key: summary} for every finished item
+    in this shard, [keys of other shards]).
 
     ``inputs(item)``, optional: a fingerprint of what the item is computed from (e.g. :func:`inputs_fingerprint`
     of its input files and rows). It is recorded in the marker and must match too, so an item whose upstream input
-    changed is recomputed (the stage folders are DVC ``persist`` outputs: without it an item keeps the output of
-    the old input). With it a rejected item is final as well (not retried) until its inputs change; without it a
-    rejected item is retried on every run. A rejected item's stale output file, if any, is removed.
+    changed is recomputed. With it a rejected item is final as well (not retried) until its inputs change; without
+    it a rejected item is retried on every run. A rejected item's stale output file, if any, is removed.
     """
     from meshpose.progress import progress_bar  # rich, imported late to keep schemas-only use light
+    from stages.executor import ExecutorConfig, compute_objects
     from stages.registry import code_fingerprint
 
     cfg_hash = f"{cfg_hash}:{code_fingerprint(stage)[:16]}"  # new code → stale markers → recompute
@@ -177,27 +194,59 @@ def map_objects(stage: str, items: Sequence[Item], key: Callable[[Item], str], o
     mine = [it for i, it in enumerate(items) if i % count == index]
     others = [key(it) for i, it in enumerate(items) if i % count != index]
     summaries: dict[str, Any] = {}
+    todo: list[tuple[Item, str | None]] = []
     with progress_bar(description, total=len(mine)) as advance:
         for item in mine:
-            out = output(item)
-            marker = out.with_name(out.name + ".done.json")
-            done = _read_marker(marker)
+            stored = ws.resume_path(output(item))
+            done = _read_marker(_marker_of(stored))
             fingerprint = inputs(item) if inputs is not None else None
             if done and "summary" in done and done.get("config_hash") == cfg_hash and \
-                    done.get("inputs") == fingerprint and _output_matches(done, out, fingerprint is not None):
+                    done.get("inputs") == fingerprint and _output_matches(done, stored, fingerprint is not None):
                 summaries[key(item)] = done["summary"]
+                _publish(stored, output(item))
+                advance()
             else:
-                try:
-                    summary = compute(item)
-                except ItemRejected as rej:
-                    summary = {"rejected": rej.reason}
-                    out.unlink(missing_ok=True)  # an earlier run's output for an input that is now rejected
-                sha = file_sha256(out) if out.exists() else None
-                atomic_write_text(marker, json.dumps({"config_hash": cfg_hash, "inputs": fingerprint, "sha256": sha,
-                                                      "summary": summary}))
-                summaries[key(item)] = summary
+                todo.append((item, fingerprint))
+        jobs = [(i, item, ws.resume_path(output(item))) for i, (item, _) in enumerate(todo)]
+        executor = ExecutorConfig.from_params(params or {})
+        device = BaseConfig.from_params(params or {}).device
+        for i, summary in compute_objects(make_compute, jobs, executor, needs_gpu, device):
+            item, fingerprint = todo[i]
+            stored = ws.resume_path(output(item))
+            if isinstance(summary, dict) and "rejected" in summary:
+                stored.unlink(missing_ok=True)  # an earlier run's output for an input that is now rejected
+            sha = file_sha256(stored) if stored.exists() else None
+            atomic_write_text(_marker_of(stored), json.dumps({"config_hash": cfg_hash, "inputs": fingerprint,
+                                                               "sha256": sha, "summary": summary}))
+            summaries[key(item)] = summary
+            _publish(stored, output(item))
             advance()
     return summaries, others
+
+
+def _marker_of(stored: Path) -> Path:
+    return stored.with_name(stored.name + ".done.json")
+
+
+def _publish(stored: Path, published: Path) -> None:
+    """Put the stored output at its place in the stage folder: a hard link (no copy; every write replaces files,
+    never edits them, so the two names cannot diverge), or a copy where links are refused. No stored file (a
+    rejected item): no published one either."""
+    import shutil
+
+    if not stored.exists():
+        published.unlink(missing_ok=True)
+        return
+    if published.exists() and os.path.samefile(stored, published):
+        return
+    published.parent.mkdir(parents=True, exist_ok=True)
+    staging = published.with_name(f".{published.name}.publish")  # hidden: .dvcignore'd like every temp file
+    staging.unlink(missing_ok=True)
+    try:
+        os.link(stored, staging)
+    except OSError:
+        shutil.copyfile(stored, staging)
+    os.replace(staging, published)
 
 
 class ItemRejected(Exception):

@@ -80,18 +80,27 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     objects = training_segments(ws)
     require_usable(STAGE, len(objects), "segmented training objects")
     deltas = paper_view_grid_deg(cfg.num_views)
-    generate_one = _emulator(cfg, base, ws, deltas) if cfg.backend == "emulator" else _zero123(cfg, base, ws, deltas)
+    if cfg.backend == "zero123_onnx" and not cfg.model_dir:
+        raise ConfigError("generate.backend = 'zero123_onnx' needs generate.model_dir (an exported model folder; "
+                          "see `pipeline export zero123`)")
     cfg_dict = {"base": base.model_dump(), STAGE: cfg.model_dump()}
     npz_path = lambda r: out / "views" / f"{r.image_id}.npz"  # noqa: E731
 
-    def compute(row: SegmentRow) -> dict:
-        images, truth = generate_one(row)
-        write_npz(npz_path(row), {"images": images}, VIEWS_NPZ)
-        return {"num_views": len(images), "truth": truth}
+    def make_compute():  # built once per process (a Ray actor too): the ONNX sessions or the emulator
+        generate_one = (_emulator if cfg.backend == "emulator" else _zero123)(cfg, base, ws, deltas)
 
-    summaries, others = map_objects(STAGE, objects, key=lambda r: r.image_id, output=npz_path, compute=compute,
-                                    cfg_hash=config_hash(cfg_dict), shard=parse_shard(shard),
-                                    description="generate views", inputs=lambda r: _inputs(ws, cfg, r))
+        def compute(row: SegmentRow, path) -> dict:
+            images, truth = generate_one(row)
+            write_npz(path, {"images": images}, VIEWS_NPZ)
+            return {"num_views": len(images), "truth": truth}
+
+        return compute
+
+    summaries, others = map_objects(ws, STAGE, objects, key=lambda r: r.image_id, output=npz_path,
+                                    make_compute=make_compute, cfg_hash=config_hash(cfg_dict),
+                                    shard=parse_shard(shard), description="generate views",
+                                    inputs=lambda r: _inputs(ws, cfg, r), params=params,
+                                    needs_gpu=cfg.backend == "zero123_onnx")
     result = StageResult(inputs=[segments_table])
     if others:
         return finish_shard(ws, STAGE, cfg_dict, result, started, len(summaries), len(others))
@@ -157,9 +166,6 @@ def _zero123(cfg: Config, base: BaseConfig, ws: Workspace, deltas: np.ndarray):
 
     from meshpose.backends.zero123 import Zero123OnnxGenerator
 
-    if not cfg.model_dir:
-        raise ConfigError("generate.backend = 'zero123_onnx' needs generate.model_dir (an exported model folder; "
-                          "see `pipeline export zero123`)")
     generator = Zero123OnnxGenerator(cfg.model_dir, steps=cfg.steps, guidance_scale=cfg.guidance_scale)
 
     def generate(row: SegmentRow):

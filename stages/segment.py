@@ -69,41 +69,48 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     images_table = ws.stage_dir("prepare") / "images.parquet"
     images = read_rows(images_table, ImageRow)
     test_backend = cfg.test_backend or cfg.backend
-    segmenters = {"train": build_segmenter(cfg.backend, **_options(cfg, cfg.backend))}
-    if test_backend != "box":
-        segmenters["test"] = build_segmenter(test_backend, **_options(cfg, test_backend))
     cfg_dict = {"base": base.model_dump(), STAGE: cfg.model_dump()}
 
-    def compute(row: ImageRow) -> dict:
-        try:
-            loaded = read_image_rgb(ws.resolve(row.path))
-        except ImageReadError as exc:
-            raise ItemRejected(exc.reason) from None
-        box = [c * loaded.downscale for c in row.box] if row.box else None
-        if row.split == "test" and test_backend == "box":
-            if box is None:
-                raise ItemRejected("test image without a box (test_backend 'box' needs one)")
-            mask = _box_mask(loaded.image.shape[:2], box)
-            quality = {"area_fraction": float(mask.mean()), "border_contact": 0.0}
-        else:  # a test photo is segmented as a user's would be: without the data set's box
-            result = segmenters.get(row.split, segmenters["train"])(loaded.image, None if row.split == "test" else box)
-            if result.reject_reason:
-                raise ItemRejected(result.reject_reason)
-            mask, quality = result.mask, result.quality
-        crop, transform = crop_on_white(loaded.image, mask, out_size=cfg.crop_size, fit=cfg.fit)
-        crop_mask = _crop_mask(mask, transform, cfg.crop_size)
-        write_npz(out / "crops" / f"{row.image_id}.npz", {"image": crop, "mask": crop_mask}, CROP_NPZ)
-        ys, xs = mask.nonzero()
-        box_read = np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], np.float64)
-        return {"box": (box_read / loaded.downscale).tolist(),  # the file's pixels, like the row's box
-                "scale": float(transform.scale) * loaded.downscale, "offset_u": float(transform.offset_u),
-                "offset_v": float(transform.offset_v), **{k: float(v) for k, v in quality.items()}}
+    def make_compute():  # built once per process (a Ray actor too): the ONNX sessions
+        segmenters = {"train": build_segmenter(cfg.backend, **_options(cfg, cfg.backend))}
+        if test_backend != "box":
+            segmenters["test"] = build_segmenter(test_backend, **_options(cfg, test_backend))
 
-    summaries, others = map_objects(STAGE, images, key=lambda r: r.image_id,
-                                    output=lambda r: out / "crops" / f"{r.image_id}.npz", compute=compute,
+        def compute(row: ImageRow, path) -> dict:
+            try:
+                loaded = read_image_rgb(ws.resolve(row.path))
+            except ImageReadError as exc:
+                raise ItemRejected(exc.reason) from None
+            box = [c * loaded.downscale for c in row.box] if row.box else None
+            if row.split == "test" and test_backend == "box":
+                if box is None:
+                    raise ItemRejected("test image without a box (test_backend 'box' needs one)")
+                mask = _box_mask(loaded.image.shape[:2], box)
+                quality = {"area_fraction": float(mask.mean()), "border_contact": 0.0}
+            else:  # a test photo is segmented as a user's would be: without the data set's box
+                segmenter = segmenters.get(row.split, segmenters["train"])
+                result = segmenter(loaded.image, None if row.split == "test" else box)
+                if result.reject_reason:
+                    raise ItemRejected(result.reject_reason)
+                mask, quality = result.mask, result.quality
+            crop, transform = crop_on_white(loaded.image, mask, out_size=cfg.crop_size, fit=cfg.fit)
+            crop_mask = _crop_mask(mask, transform, cfg.crop_size)
+            write_npz(path, {"image": crop, "mask": crop_mask}, CROP_NPZ)
+            ys, xs = mask.nonzero()
+            box_read = np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], np.float64)
+            return {"box": (box_read / loaded.downscale).tolist(),  # the file's pixels, like the row's box
+                    "scale": float(transform.scale) * loaded.downscale, "offset_u": float(transform.offset_u),
+                    "offset_v": float(transform.offset_v), **{k: float(v) for k, v in quality.items()}}
+
+        return compute
+
+    uses_onnx = "sam_onnx" in (cfg.backend, test_backend)
+    summaries, others = map_objects(ws, STAGE, images, key=lambda r: r.image_id,
+                                    output=lambda r: out / "crops" / f"{r.image_id}.npz", make_compute=make_compute,
                                     cfg_hash=config_hash(cfg_dict), shard=parse_shard(shard),
                                     description="segment",
-                                    inputs=lambda r: inputs_fingerprint(ws.resolve(r.path), r))
+                                    inputs=lambda r: inputs_fingerprint(ws.resolve(r.path), r),
+                                    params=params, needs_gpu=uses_onnx)
     result = StageResult(inputs=[images_table])
     if others:
         return finish_shard(ws, STAGE, cfg_dict, result, started, len(summaries), len(others))

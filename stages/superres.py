@@ -43,22 +43,28 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     views = read_rows(views_table, ViewRow)
     objects = sorted({v.object_id: v.path for v in views}.items())
     require_usable(STAGE, len(objects), "view sets")
-    try:
-        upscale = upscaler_from_settings(cfg)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from None
     cfg_dict = {"base": base.model_dump(), STAGE: cfg.model_dump()}
     npz_path = lambda item: out / "views" / f"{item[0]}.npz"  # noqa: E731
 
-    def compute(item) -> dict:
-        images = read_npz(ws.resolve(item[1]), VIEWS_NPZ)["images"]
-        upscaled = upscale(images)
-        write_npz(npz_path(item), {"images": upscaled}, VIEWS_NPZ)
-        return {"size": int(upscaled.shape[1])}
+    def make_compute():  # built once per process (a Ray actor too): the ONNX session
+        try:
+            upscale = upscaler_from_settings(cfg)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
 
-    summaries, others = map_objects(STAGE, objects, key=lambda it: it[0], output=npz_path, compute=compute,
-                                    cfg_hash=config_hash(cfg_dict), shard=parse_shard(shard), description="superres",
-                                    inputs=lambda it: inputs_fingerprint(ws.resolve(it[1])))
+        def compute(item, path) -> dict:
+            images = read_npz(ws.resolve(item[1]), VIEWS_NPZ)["images"]
+            upscaled = upscale(images)
+            write_npz(path, {"images": upscaled}, VIEWS_NPZ)
+            return {"size": int(upscaled.shape[1])}
+
+        return compute
+
+    summaries, others = map_objects(ws, STAGE, objects, key=lambda it: it[0], output=npz_path,
+                                    make_compute=make_compute, cfg_hash=config_hash(cfg_dict),
+                                    shard=parse_shard(shard), description="superres",
+                                    inputs=lambda it: inputs_fingerprint(ws.resolve(it[1])),
+                                    params=params, needs_gpu=cfg.backend != "lanczos")
     result = StageResult(inputs=[views_table])
     if others:
         return finish_shard(ws, STAGE, cfg_dict, result, started, len(summaries), len(others))

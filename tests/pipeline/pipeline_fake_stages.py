@@ -52,7 +52,9 @@ def _make_run(name: str, cfg_cls, upstream: tuple[str, ...]):
         (out / "out.txt").write_text(json.dumps(payload, sort_keys=True))
         outputs = [out / "out.txt"]
         if name == "c":
-            (ws.root / "artifacts" / "metrics.json").write_text(json.dumps({"acc30": 0.5}))
+            # keyed by protocol like the real metrics.json; the value follows c.tags, so experiments differ
+            metrics = {"zero_annotation": {"acc30": len(cfg.tags) / 10}}
+            (ws.root / "artifacts" / "metrics.json").write_text(json.dumps(metrics))
             outputs.append(ws.root / "artifacts" / "metrics.json")
         with open(ws.root / "runs.log", "a") as fh:
             fh.write(name + "\n")

@@ -19,7 +19,7 @@ def test_workspace_flavour_from_the_fake_registry(fake_registry):
     assert stages["b"]["deps"] == ["artifacts/a"]
     assert stages["c"]["cmd"] == "pipeline stage c"
     assert stages["c"]["params"] == ["base", "c"]
-    assert stages["c"]["outs"] == [{"artifacts/c": {"persist": True, "cache": False}}]
+    assert stages["c"]["outs"] == ["artifacts/c"], "cached (run-cache, push/pull), not persisted"
     assert stages["c"]["metrics"] == [{"artifacts/metrics.json": {"cache": False}}]
 
 
@@ -38,7 +38,8 @@ def test_repo_flavour_lists_the_code_of_each_stage():
         for code in (f"stages/{name}.py", "stages/base.py", "schemas/io.py"):
             assert code in entry["deps"]
         assert entry["params"][0] == "base" and set(entry["params"]) == set(spec.params) | {"base"}
-        assert entry["outs"] == [{f"artifacts/{name}": {"persist": True, "cache": False}}]
+        assert entry["outs"] == [f"artifacts/{name}"]
+        assert "executor" not in entry["params"], "where objects run must not rerun a stage"
     evaluate = stages["evaluate"]
     assert evaluate["metrics"] == [{"artifacts/metrics.json": {"cache": False}}]
     plots = {next(iter(p)): next(iter(p.values())) for p in evaluate["plots"]}
@@ -71,7 +72,7 @@ def test_committed_params_yaml_has_exactly_the_registry_sections():
 
     params = yaml.safe_load((REPO / "params.yaml").read_text())
     assert list(params) == sections()
-    assert set(sections()) == {"base", *REGISTRY}
+    assert set(sections()) == {"base", "executor", *REGISTRY}
     for spec in REGISTRY.values():
         assert set(spec.params) <= set(params)
 

@@ -18,6 +18,7 @@ def P(fake_registry):
 def test_defaults_come_from_the_configs(P):
     assert P.defaults() == {
         "base": {"seed": 0, "category": "car", "device": "auto", "threads": 0},
+        "executor": {"kind": "local", "ray_address": None, "actors": 0},
         "a": {"n": 3, "word": "x"},
         "b": {"scale": 1.0, "mode": "plain"},
         "c": {"tags": [1, 2], "fail": False},
@@ -66,7 +67,7 @@ def test_unknown_key_lists_the_valid_keys(P):
 def test_unknown_section_lists_the_valid_sections(P):
     with pytest.raises(ConfigError) as err:
         P.resolve_params("default", ["train.epochs=2"])
-    assert "unknown section 'train'" in str(err.value) and "base, a, b, c" in str(err.value)
+    assert "unknown section 'train'" in str(err.value) and "base, executor, a, b, c" in str(err.value)
 
 
 def test_wrong_type_names_key_value_and_what_is_allowed(P):

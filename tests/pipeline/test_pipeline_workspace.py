@@ -5,6 +5,7 @@ from __future__ import annotations
 import configparser
 import re
 import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -43,15 +44,29 @@ def test_init_makes_a_self_contained_offline_workspace(workspace):
 
     assert yaml.safe_load((workspace / "dvc.yaml").read_text()) == build_dvc_yaml("workspace")
     params = yaml.safe_load((workspace / "params.yaml").read_text())
-    assert params["a"] == {"n": 3, "word": "x"} and list(params) == ["base", "a", "b", "c"]
+    assert params["a"] == {"n": 3, "word": "x"} and list(params) == ["base", "executor", "a", "b", "c"]
     assert "# preset: default" in (workspace / "params.yaml").read_text()
     config = configparser.ConfigParser()
     config.read(workspace / ".dvc" / "config")
-    assert config.get("core", "no_scm").lower() == "true"
+    assert not config.has_option("core", "no_scm"), "a git workspace: DVC's experiments need git"
     assert config.get("core", "analytics").lower() == "false"
     assert config.get("core", "autostage").lower() == "false"
-    assert not (workspace / ".git").exists()
     assert "/artifacts/**/.*" in (workspace / ".dvcignore").read_text()  # hidden temp files of atomic writes
+    assert "/artifacts/.resume/" in (workspace / ".gitignore").read_text()
+    git = lambda *args: subprocess.run(["git", *args], cwd=workspace, capture_output=True, text=True,  # noqa: E731
+                                       check=True).stdout
+    assert len(git("log", "--oneline").splitlines()) == 1, "the set-up is the first commit"
+    assert set(git("ls-files").split()) >= {"params.yaml", "dvc.yaml", ".dvc/config", ".gitignore", ".dvcignore"}
+    assert git("status", "--porcelain") == "", "nothing left uncommitted"
+
+
+def test_init_no_git_makes_dvc_alone(cli, fake_registry, tmp_path):
+    ws = tmp_path / "ws"
+    result = cli("init", ws, "--no-git")
+    assert result.exit_code == 0, result.output
+    config = configparser.ConfigParser()
+    config.read(ws / ".dvc" / "config")
+    assert config.get("core", "no_scm").lower() == "true" and not (ws / ".git").exists()
 
 
 def test_init_keeps_an_existing_params_yaml_unless_forced(cli, workspace):
@@ -132,7 +147,8 @@ def test_real_registry_workspace_parses_in_dvc(cli, tmp_path):
             assert list(stages) == [n for n, spec in REGISTRY.items() if not spec.optional]
             evaluate = stages["evaluate"]
             assert {o.def_path for o in evaluate.outs} >= {"artifacts/evaluate", "artifacts/metrics.json"}
-            assert all(o.persist for o in evaluate.outs if o.def_path == "artifacts/evaluate")
+            folder = next(o for o in evaluate.outs if o.def_path == "artifacts/evaluate")
+            assert folder.use_cache and not folder.persist
 
 
 @pytest.mark.slow

@@ -100,9 +100,14 @@ def _script(tmp_path: Path, name: str, text: str) -> Path:
     return path
 
 
+def _store(ws: Path) -> Path:
+    """Where generate computes its view sets and keeps their done-markers (stages.base.map_objects)."""
+    return ws / "artifacts" / ".resume" / "generate" / "views"
+
+
 def test_sigkill_and_resume_recompute_only_unfinished_objects(workspaces, tmp_path):
     ws, reference = workspaces
-    views = ws / "artifacts" / "generate" / "views"
+    views = _store(ws)
 
     # 1. SIGKILL from outside once three objects are done
     proc = subprocess.Popen([sys.executable, str(_script(tmp_path, "slow.py", SLOW_CHILD)), str(ws)],
@@ -140,6 +145,9 @@ def test_sigkill_and_resume_recompute_only_unfinished_objects(workspaces, tmp_pa
     assert result.returncode == 0, result.stdout + result.stderr
     assert _object_files(identity(views), second) == after_second, "finished objects were recomputed"
     assert _finished(views) == {f"train_{i:05d}" for i in range(N_OBJECTS)}
+    published = ws / "artifacts" / "generate" / "views"
+    assert all((published / f"{name}.npz").samefile(views / f"{name}.npz") for name in _finished(views)), \
+        "the stage folder holds the stored view sets (hard links)"
 
     # outputs equal to the uninterrupted run's, file by file (hidden temp files are .dvcignore'd)
     ours, theirs = ws / "artifacts" / "generate", reference / "artifacts" / "generate"
@@ -182,7 +190,7 @@ def test_a_damaged_output_or_marker_is_recomputed_not_read_as_valid(workspaces, 
     _, reference = workspaces
     ws = tmp_path / "ws"
     shutil.copytree(reference, ws)
-    views = ws / "artifacts" / "generate" / "views"
+    views = _store(ws)
     victim = views / "train_00003.npz"
     CORRUPTIONS[corruption](victim, victim.with_name(victim.name + ".done.json"))
     before = identity(views)
@@ -192,6 +200,7 @@ def test_a_damaged_output_or_marker_is_recomputed_not_read_as_valid(workspaces, 
     assert changed == {"train_00003.npz", "train_00003.npz.done.json"}, "exactly the damaged object is redone"
     ref_views = reference / "artifacts" / "generate" / "views"
     assert victim.read_bytes() == (ref_views / victim.name).read_bytes()
+    assert (ws / "artifacts" / "generate" / "views" / victim.name).read_bytes() == victim.read_bytes()
     assert_parquet_equal(ws / "artifacts" / "generate" / "views.parquet",
                          reference / "artifacts" / "generate" / "views.parquet")
 
@@ -217,25 +226,25 @@ class _Toy:
         self.root, self.inputs, self.calls = root, {"a": "1", "b": "2", "c": "3"}, []
 
     def output(self, item: str) -> Path:
-        return self.root / f"{item}.txt"
+        return self.root / "artifacts" / "segment" / f"{item}.txt"
 
-    def compute(self, item: str) -> dict:
+    def compute(self, item: str, path: Path) -> dict:
         from schemas.io import atomic_write_text
         from stages.base import ItemRejected
 
         self.calls.append(item)
         if self.inputs[item] == "bad":
             raise ItemRejected(f"input of {item} is bad")
-        atomic_write_text(self.output(item), f"{item}={self.inputs[item]}")
+        atomic_write_text(path, f"{item}={self.inputs[item]}")
         return {"value": self.inputs[item]}
 
     def run(self, cfg: str = "cfg", use_inputs: bool = True):
-        from stages.base import inputs_fingerprint, map_objects
+        from stages.base import Workspace, inputs_fingerprint, map_objects
 
         self.calls = []
         fingerprint = (lambda item: inputs_fingerprint(item, self.inputs[item])) if use_inputs else None
-        summaries, _ = map_objects("segment", ["a", "b", "c"], key=str, output=self.output, compute=self.compute,
-                                   cfg_hash=cfg, inputs=fingerprint)
+        summaries, _ = map_objects(Workspace(self.root), "segment", ["a", "b", "c"], key=str, output=self.output,
+                                   make_compute=lambda: self.compute, cfg_hash=cfg, inputs=fingerprint)
         return summaries
 
 
