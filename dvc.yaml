@@ -15,6 +15,7 @@ stages:
     - meshpose/geometry/__init__.py
     - meshpose/geometry/pose.py
     - meshpose/imageio.py
+    - meshpose/parallel.py
     - meshpose/progress.py
     - meshpose/render/__init__.py
     - meshpose/render/rasterizer.py
@@ -38,7 +39,6 @@ stages:
     - schemas/prepare.py
     - stages/__init__.py
     - stages/base.py
-    - stages/executor.py
     - stages/prepare.py
     - stages/prepare_datasets.py
     - stages/registry.py
@@ -58,6 +58,7 @@ stages:
     - meshpose/backends/onnx_session.py
     - meshpose/backends/segment.py
     - meshpose/imageio.py
+    - meshpose/parallel.py
     - meshpose/progress.py
     - schemas/__init__.py
     - schemas/common.py
@@ -70,7 +71,6 @@ stages:
     - schemas/segment.py
     - stages/__init__.py
     - stages/base.py
-    - stages/executor.py
     - stages/registry.py
     - stages/segment.py
     params:
@@ -92,6 +92,7 @@ stages:
     - meshpose/geometry/__init__.py
     - meshpose/geometry/pose.py
     - meshpose/geometry/views.py
+    - meshpose/parallel.py
     - meshpose/progress.py
     - meshpose/render/__init__.py
     - meshpose/render/rasterizer.py
@@ -120,7 +121,6 @@ stages:
     - stages/catalog/__init__.py
     - stages/catalog/images.py
     - stages/catalog/truth.py
-    - stages/executor.py
     - stages/generate.py
     - stages/registry.py
     params:
@@ -137,6 +137,7 @@ stages:
     - meshpose/backends/__init__.py
     - meshpose/backends/onnx_session.py
     - meshpose/backends/superres.py
+    - meshpose/parallel.py
     - meshpose/progress.py
     - schemas/__init__.py
     - schemas/common.py
@@ -148,7 +149,6 @@ stages:
     - schemas/parquet.py
     - stages/__init__.py
     - stages/base.py
-    - stages/executor.py
     - stages/registry.py
     - stages/superres.py
     params:
@@ -192,6 +192,7 @@ stages:
     - meshpose/model/trainer.py
     - meshpose/model/view_check.py
     - meshpose/model/visual_hull.py
+    - meshpose/parallel.py
     - meshpose/progress.py
     - meshpose/render/__init__.py
     - meshpose/render/rasterizer.py
@@ -215,7 +216,6 @@ stages:
     - stages/catalog/images.py
     - stages/catalog/training_views.py
     - stages/catalog/views.py
-    - stages/executor.py
     - stages/registry.py
     - stages/train.py
     params:
@@ -260,6 +260,7 @@ stages:
     - meshpose/model/trainer.py
     - meshpose/model/view_check.py
     - meshpose/model/visual_hull.py
+    - meshpose/parallel.py
     - meshpose/progress.py
     - meshpose/render/__init__.py
     - meshpose/render/rasterizer.py
@@ -284,7 +285,6 @@ stages:
     - stages/catalog/models.py
     - stages/catalog/training_views.py
     - stages/catalog/views.py
-    - stages/executor.py
     - stages/merge.py
     - stages/registry.py
     params:
@@ -327,6 +327,7 @@ stages:
     - meshpose/model/resnet.py
     - meshpose/model/trainer.py
     - meshpose/model/view_check.py
+    - meshpose/parallel.py
     - meshpose/progress.py
     - meshpose/render/__init__.py
     - meshpose/render/rasterizer.py
@@ -355,7 +356,6 @@ stages:
     - stages/catalog/images.py
     - stages/catalog/truth.py
     - stages/catalog/views.py
-    - stages/executor.py
     - stages/registry.py
     - stages/upper_bound.py
     params:
@@ -406,6 +406,7 @@ stages:
     - meshpose/model/resnet.py
     - meshpose/model/trainer.py
     - meshpose/model/view_check.py
+    - meshpose/parallel.py
     - meshpose/progress.py
     - meshpose/render/__init__.py
     - meshpose/render/rasterizer.py
@@ -432,7 +433,6 @@ stages:
     - stages/catalog/test_split.py
     - stages/evaluate.py
     - stages/evaluate_report.py
-    - stages/executor.py
     - stages/registry.py
     params:
     - base

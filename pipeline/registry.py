@@ -75,17 +75,15 @@ def sections() -> list[str]:
 
 def config_class(section: str):
     """The pydantic Config of a params section (``base`` → stages.base.BaseConfig, ``executor`` →
-    stages.executor.ExecutorConfig, else the stage's Config).
+    stages.base.ExecutorConfig, else the stage's Config).
 
     Raises ConfigError for a section that is no stage, or whose Config declares another SECTION (its params
     would be read from the wrong place)."""
-    from stages.base import BaseConfig, ConfigError
+    from stages.base import BaseConfig, ConfigError, ExecutorConfig
 
     if section == "base":
         return BaseConfig
     if section == "executor":
-        from stages.executor import ExecutorConfig
-
         return ExecutorConfig
     registry = get_registry()
     if section not in registry:

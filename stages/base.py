@@ -3,6 +3,7 @@ sections), the resumable per-object map, and the manifest writer."""
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -11,7 +12,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -77,6 +78,22 @@ class BaseConfig(StageConfig):
     @classmethod
     def _known_device(cls, v: str) -> str:
         return check_device(v)
+
+
+class ExecutorConfig(StageConfig):
+    """params.yaml `executor`: where the per-object stages (segment, generate, superres) compute their objects.
+    No DVC stage tracks this section and no config hash includes it: it changes where objects are computed, never
+    what, so switching reruns nothing and the artifacts are byte-identical either way."""
+
+    SECTION: ClassVar[str] = "executor"
+    kind: Literal["local", "ray"] = Field(
+        "local", description="'local': in the stage's process; 'ray': one Ray actor per free CPU (or GPU for an "
+                             "ONNX model), each building its model once (pip install meshpose[ray])")
+    ray_address: str | None = Field(
+        None, description="ray: null starts a local Ray on this machine; 'auto' joins the cluster `ray start` "
+                          "made here; 'ray://HOST:10001' a remote cluster through Ray Client")
+    actors: int = Field(0, ge=0, description="ray: how many actors; 0 = as many as the cluster's free CPUs "
+                                             "(GPUs for ONNX stages) allow")
 
 
 def check_device(v: str) -> str:
@@ -172,8 +189,8 @@ def map_objects(ws: Workspace, stage: str, items: Sequence[Item], key: Callable[
     deletes, and hard-linked (or copied) to ``output(item)``. ``make_compute()`` builds the computation once (a
     model session, an emulator); ``compute(item, path)`` must write ``path`` atomically and return a JSON-able
     summary, or raise :class:`ItemRejected`. Where it runs is the ``executor`` section of ``params``
-    (:class:`stages.executor.ExecutorConfig`; in this process without it), with one GPU per Ray actor when
-    ``needs_gpu`` (an ONNX model), the cluster has GPUs and ``base.device`` is not 'cpu'.
+    (:class:`ExecutorConfig`; in this process without it; :mod:`meshpose.parallel`), with one GPU per Ray actor
+    when ``needs_gpu`` (an ONNX model), the cluster has GPUs and ``base.device`` is not 'cpu'.
 
     A done-marker ``<stored>.done.json`` beside each stored output records the config hash (with the fingerprint
     of the stage's code folded in) and the output's sha256; an item is skipped only when both still match, so a
@@ -185,8 +202,8 @@ def map_objects(ws: Workspace, stage: str, items: Sequence[Item], key: Callable[
     changed is recomputed. With it a rejected item is final as well (not retried) until its inputs change; without
     it a rejected item is retried on every run. A rejected item's stale output file, if any, is removed.
     """
+    from meshpose.parallel import compute_all
     from meshpose.progress import progress_bar  # rich, imported late to keep schemas-only use light
-    from stages.executor import ExecutorConfig, compute_objects
     from stages.registry import code_fingerprint
 
     cfg_hash = f"{cfg_hash}:{code_fingerprint(stage)[:16]}"  # new code → stale markers → recompute
@@ -209,8 +226,10 @@ def map_objects(ws: Workspace, stage: str, items: Sequence[Item], key: Callable[
                 todo.append((item, fingerprint))
         jobs = [(i, item, ws.resume_path(output(item))) for i, (item, _) in enumerate(todo)]
         executor = ExecutorConfig.from_params(params or {})
-        device = BaseConfig.from_params(params or {}).device
-        for i, summary in compute_objects(make_compute, jobs, executor, needs_gpu, device):
+        wants_gpu = needs_gpu and BaseConfig.from_params(params or {}).device != "cpu"
+        for i, summary in compute_all(functools.partial(_rejections_as_summaries, make_compute), jobs,
+                                      on_ray=executor.kind == "ray", ray_address=executor.ray_address,
+                                      actors=executor.actors, wants_gpu=wants_gpu):
             item, fingerprint = todo[i]
             stored = ws.resume_path(output(item))
             if isinstance(summary, dict) and "rejected" in summary:
@@ -222,6 +241,20 @@ def map_objects(ws: Workspace, stage: str, items: Sequence[Item], key: Callable[
             _publish(stored, output(item))
             advance()
     return summaries, others
+
+
+def _rejections_as_summaries(make_compute: Callable[[], Callable[[Item, Path], Any]]):
+    """The computation, with :class:`ItemRejected` turned into the summary ``{"rejected": reason}`` (module level:
+    Ray pickles it by reference)."""
+    compute = make_compute()
+
+    def compute_or_reject(item: Item, path: Path) -> Any:
+        try:
+            return compute(item, path)
+        except ItemRejected as rejected:
+            return {"rejected": rejected.reason}
+
+    return compute_or_reject
 
 
 def _marker_of(stored: Path) -> Path:

@@ -1,5 +1,6 @@
-"""`executor.kind = ray`: the per-object stages on a local Ray with 2 CPUs give the local executor's artifacts byte
-for byte, survive a killed worker, and resume after a killed driver without redoing finished objects.
+"""`executor.kind = ray` (stages.base.map_objects over meshpose.parallel): the per-object stages on a local Ray
+with 2 CPUs give the local executor's artifacts byte for byte, survive a killed worker, and resume after a killed
+driver without redoing finished objects.
 
 The driver test comes first: it starts its own Ray in a subprocess, before this process starts the Ray the
 other tests share (``ray_cluster``).
