@@ -8,6 +8,7 @@ other tests share (``ray_cluster``).
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -115,6 +116,20 @@ def test_ray_gives_the_local_executors_artifacts_byte_for_byte(prepared, ray_clu
     shutil.copytree(prepared[0], ws)
     run_stages(write_workspace_params(ws, *SETS, *ON_RAY), ws, *PER_OBJECT)
     _assert_same_artifacts(ws, reference, PER_OBJECT)
+
+
+def test_rejections_on_ray_are_the_local_executors(prepared, ray_cluster, tmp_path):
+    """A broken photo is rejected inside a Ray actor and recorded by the driver as it is locally."""
+    runs = {}
+    for name, sets in (("local", ()), ("ray", ON_RAY)):
+        ws = runs[name] = tmp_path / name
+        shutil.copytree(prepared[0], ws)
+        broken = sorted((ws / "artifacts" / "prepare" / "images").glob("test_*.png"))[0]
+        broken.write_bytes(broken.read_bytes()[:100])  # a truncated PNG
+        run_stages(write_workspace_params(ws, *SETS, *sets), ws, "segment")
+    manifest = json.loads((runs["ray"] / "artifacts" / "segment" / "manifest.json").read_text())
+    assert [r["item_id"] for r in manifest["rejected"]] == [broken.stem]
+    _assert_same_artifacts(runs["ray"], runs["local"], ("segment",))
 
 
 def _object_workers() -> list[int]:
