@@ -39,3 +39,12 @@ def cli(monkeypatch):
         return runner.invoke(app, [str(a) for a in args])
 
     return invoke
+
+
+@pytest.fixture
+def workspace(cli, fake_registry, tmp_path):
+    """A `pipeline init` workspace of the fake stages (a git repository with DVC)."""
+    ws = tmp_path / "ws"
+    result = cli("init", ws)
+    assert result.exit_code == 0, result.output
+    return ws

@@ -84,6 +84,16 @@ REGISTRY = {
     "c": FakeSpec("c", ("b",), ("base", "c"), description="third", metrics=("artifacts/metrics.json",)),
 }
 
+def read_runs(ws) -> list[str]:
+    """The stages that ran since the last call (``runs.log``, which this call empties)."""
+    from pathlib import Path
+
+    path = Path(ws) / "runs.log"
+    lines = path.read_text().split() if path.exists() else []
+    path.unlink(missing_ok=True)
+    return lines
+
+
 PRESETS = {
     "smoke": {"a": {"n": 1}, "c": {}},
     "default": {"base": {}},

@@ -11,15 +11,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from pipeline_fake_stages import read_runs
 
 pytestmark = [pytest.mark.slow, pytest.mark.filterwarnings("ignore::DeprecationWarning:dvc.*")]
-
-
-def _log(ws: Path) -> list[str]:
-    path = ws / "runs.log"
-    lines = path.read_text().split() if path.exists() else []
-    path.unlink(missing_ok=True)
-    return lines
 
 
 def _command(ws: Path, *args: str) -> str:
@@ -33,22 +27,14 @@ def _command(ws: Path, *args: str) -> str:
     return proc.stdout
 
 
-@pytest.fixture
-def workspace(cli, fake_registry, tmp_path):
-    ws = tmp_path / "ws"
-    result = cli("init", ws)
-    assert result.exit_code == 0, result.output
-    return ws
-
-
 def test_the_run_cache_brings_a_result_back_when_params_return(cli, workspace):
     run = lambda *sets: cli("run", "--workspace", workspace, *[f"--set={s}" for s in sets])  # noqa: E731
-    assert run().exit_code == 0 and _log(workspace) == ["a", "b", "c"]
+    assert run().exit_code == 0 and read_runs(workspace) == ["a", "b", "c"]
     first = {name: (workspace / "artifacts" / name / "out.txt").read_text() for name in "abc"}
-    assert run("a.n=5").exit_code == 0 and _log(workspace) == ["a", "b", "c"]
+    assert run("a.n=5").exit_code == 0 and read_runs(workspace) == ["a", "b", "c"]
     result = run("a.n=3")
     assert result.exit_code == 0, result.output
-    assert _log(workspace) == [], "back to the first params: nothing recomputed"
+    assert read_runs(workspace) == [], "back to the first params: nothing recomputed"
     assert {name: (workspace / "artifacts" / name / "out.txt").read_text() for name in "abc"} == first
     assert "nothing to do" in cli("run", "--workspace", workspace).output
 
@@ -68,7 +54,7 @@ def test_experiments_are_compared_by_their_metrics(workspace):
 
 
 def test_a_remote_round_trip_leaves_nothing_to_do(cli, workspace, tmp_path):
-    assert cli("run", "--workspace", workspace).exit_code == 0 and _log(workspace) == ["a", "b", "c"]
+    assert cli("run", "--workspace", workspace).exit_code == 0 and read_runs(workspace) == ["a", "b", "c"]
     _command(workspace, "dvc", "remote", "add", "--default", "store", str(tmp_path / "remote"))
     _command(workspace, "git", "add", "-A")
     _command(workspace, "git", "commit", "-q", "-m", "a run")
@@ -82,4 +68,4 @@ def test_a_remote_round_trip_leaves_nothing_to_do(cli, workspace, tmp_path):
             (workspace / "artifacts" / name / "out.txt").read_text()
     result = cli("run", "--workspace", clone)
     assert result.exit_code == 0 and "nothing to do: all stages are up to date" in result.output, result.output
-    assert _log(clone) == []
+    assert read_runs(clone) == []

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from pipeline_fake_stages import read_runs
 
 REPO = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning:dvc.*")
@@ -22,21 +23,6 @@ def _ran(result) -> list[str]:
     match = re.search(r"ran \d+ stage\(s\): (.+)", result.output)
     assert match, result.output
     return [s.strip() for s in match.group(1).split(",")]
-
-
-def _log(ws: Path) -> list[str]:
-    path = ws / "runs.log"
-    lines = path.read_text().split() if path.exists() else []
-    path.unlink(missing_ok=True)
-    return lines
-
-
-@pytest.fixture
-def workspace(cli, fake_registry, tmp_path):
-    ws = tmp_path / "ws"
-    result = cli("init", ws)
-    assert result.exit_code == 0, result.output
-    return ws
 
 
 def test_init_makes_a_self_contained_offline_workspace(workspace):
@@ -82,26 +68,26 @@ def test_init_keeps_an_existing_params_yaml_unless_forced(cli, workspace):
 def test_run_reruns_only_what_a_change_needs(cli, workspace):
     ws = ["--workspace", workspace]
     first = cli("run", *ws)
-    assert _ran(first) == ["a", "b", "c"] and _log(workspace) == ["a", "b", "c"]
+    assert _ran(first) == ["a", "b", "c"] and read_runs(workspace) == ["a", "b", "c"]
     assert "rejected 1: too small" in first.output  # the per-stage summary from the manifests
     assert (workspace / "artifacts" / "metrics.json").is_file() and (workspace / "dvc.lock").is_file()
 
     again = cli("run", *ws)
     assert "nothing to do: all stages are up to date" in again.output
-    assert _ran(again) == [] and _log(workspace) == []
+    assert _ran(again) == [] and read_runs(workspace) == []
 
-    assert _ran(cli("run", *ws, "--set", "c.tags=[3]")) == ["c"] and _log(workspace) == ["c"]
+    assert _ran(cli("run", *ws, "--set", "c.tags=[3]")) == ["c"] and read_runs(workspace) == ["c"]
     assert yaml.safe_load((workspace / "params.yaml").read_text())["c"]["tags"] == [3]
-    assert _ran(cli("run", *ws, "--set", "b.scale=2")) == ["b", "c"] and _log(workspace) == ["b", "c"]
+    assert _ran(cli("run", *ws, "--set", "b.scale=2")) == ["b", "c"] and read_runs(workspace) == ["b", "c"]
     assert "# set: c.tags=[3]" in (workspace / "params.yaml").read_text()
 
-    assert _ran(cli("run", *ws, "--stage", "b", "--force")) == ["b"] and _log(workspace) == ["b"]
+    assert _ran(cli("run", *ws, "--stage", "b", "--force")) == ["b"] and read_runs(workspace) == ["b"]
     status = cli("status", *ws)
     assert status.exit_code == 0, status.output
     assert re.search(r"c: out of date", status.output) and "a: up to date" in status.output
 
     assert _ran(cli("run", *ws, "--stage", "a")) == []
-    assert _ran(cli("run", *ws)) == ["c"] and _log(workspace) == ["c"]
+    assert _ran(cli("run", *ws)) == ["c"] and read_runs(workspace) == ["c"]
 
     # --preset rebuilds params.yaml: paper changes a and b, so everything downstream of a reruns
     assert _ran(cli("run", *ws, "--preset", "paper")) == ["a", "b", "c"]
