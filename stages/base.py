@@ -211,34 +211,34 @@ def map_objects(ws: Workspace, stage: str, items: Sequence[Item], key: Callable[
     mine = [it for i, it in enumerate(items) if i % count == index]
     others = [key(it) for i, it in enumerate(items) if i % count != index]
     summaries: dict[str, Any] = {}
-    todo: list[tuple[Item, str | None]] = []
+    todo: list[tuple[Item, str | None, Path, Path]] = []  # (item, inputs fingerprint, stored, published)
     with progress_bar(description, total=len(mine)) as advance:
         for item in mine:
-            stored = ws.resume_path(output(item))
+            published = output(item)
+            stored = ws.resume_path(published)
             done = _read_marker(_marker_of(stored))
             fingerprint = inputs(item) if inputs is not None else None
             if done and "summary" in done and done.get("config_hash") == cfg_hash and \
                     done.get("inputs") == fingerprint and _output_matches(done, stored, fingerprint is not None):
                 summaries[key(item)] = done["summary"]
-                _publish(stored, output(item))
+                _publish(stored, published)
                 advance()
             else:
-                todo.append((item, fingerprint))
-        jobs = [(i, item, ws.resume_path(output(item))) for i, (item, _) in enumerate(todo)]
+                todo.append((item, fingerprint, stored, published))
+        jobs = [(i, item, stored) for i, (item, _, stored, _) in enumerate(todo)]
         executor = ExecutorConfig.from_params(params or {})
         wants_gpu = needs_gpu and BaseConfig.from_params(params or {}).device != "cpu"
         for i, summary in compute_all(functools.partial(_rejections_as_summaries, make_compute), jobs,
                                       on_ray=executor.kind == "ray", ray_address=executor.ray_address,
                                       actors=executor.actors, wants_gpu=wants_gpu):
-            item, fingerprint = todo[i]
-            stored = ws.resume_path(output(item))
+            item, fingerprint, stored, published = todo[i]
             if isinstance(summary, dict) and "rejected" in summary:
                 stored.unlink(missing_ok=True)  # an earlier run's output for an input that is now rejected
             sha = file_sha256(stored) if stored.exists() else None
             atomic_write_text(_marker_of(stored), json.dumps({"config_hash": cfg_hash, "inputs": fingerprint,
                                                                "sha256": sha, "summary": summary}))
             summaries[key(item)] = summary
-            _publish(stored, output(item))
+            _publish(stored, published)
             advance()
     return summaries, others
 
