@@ -177,7 +177,8 @@ def init(root: str | Path, git: bool = False) -> bool:
     return created
 
 
-def _git(root: Path, *args: str) -> str:
+def _git(root: Path, *args: str, check: bool = True):
+    """``git ARGS`` in ``root`` (a CompletedProcess with text output); with ``check``, a failure is a DvcError."""
     import subprocess
 
     try:
@@ -185,30 +186,22 @@ def _git(root: Path, *args: str) -> str:
     except FileNotFoundError:
         raise DvcError("git is not installed: install it, or make the workspace with `pipeline init --no-git`") \
             from None
-    if proc.returncode != 0:
+    if check and proc.returncode != 0:
         raise DvcError(f"git {' '.join(args)} failed in {root}: {proc.stderr.strip() or proc.stdout.strip()}")
-    return proc.stdout
+    return proc
 
 
 def _first_commit(root: Path) -> None:
     """Commit the workspace's set-up files, once (nothing when the repository already has a commit)."""
-    import subprocess
-
-    if subprocess.run(["git", "rev-parse", "--verify", "-q", "HEAD"], cwd=root, capture_output=True).returncode == 0:
+    if _git(root, "rev-parse", "--verify", "-q", "HEAD", check=False).returncode == 0:
         return
     for key, value in FALLBACK_IDENTITY.items():
-        if not _git_config(root, key):
+        if not _git(root, "config", key, check=False).stdout.strip():
             _git(root, "config", key, value)
     files = [f for f in (".gitignore", ".dvcignore", ".dvc/config", ".dvc/.gitignore", "params.yaml", "dvc.yaml")
              if (root / f).is_file()]
     _git(root, "add", "--", *files)
     _git(root, "commit", "-q", "-m", "pipeline init: params.yaml, dvc.yaml and DVC's set-up")
-
-
-def _git_config(root: Path, key: str) -> str:
-    import subprocess
-
-    return subprocess.run(["git", "config", key], cwd=root, capture_output=True, text=True).stdout.strip()
 
 
 def _explain(exc: Exception) -> str:
