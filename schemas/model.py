@@ -31,6 +31,8 @@ class ModelSettings(BaseModel):
     distance: float = Field(gt=0, description="virtual camera distance, object units")
     icosphere_radius: float = Field(gt=0, description="neural mesh sphere radius, object units")
     icosphere_subdivisions: int = Field(ge=0, description="icosphere subdivisions of the mesh")
+    proxy_height: float = Field(default=1.0, gt=0, le=1, description="z semi-axis of the mesh over its radius "
+                                                                     "(1 = the sphere)")
     category: str | None = Field(default=None, description="object category the model was trained on")
     frame: Literal["instance", "learned", "object"] = Field(
         default="learned", description="the frame its mesh lives in: 'instance' (train: one frame per instance), "

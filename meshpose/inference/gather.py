@@ -20,6 +20,8 @@ import math
 import numpy as np
 from array_api_compat import array_namespace, device, is_torch_array
 
+from meshpose.geometry.proxy import proxy_normals
+
 __all__ = ["to_numpy", "take_rows", "no_grad_for", "camera_params", "clutter_similarity_map", "padded_similarity",
            "GatherScorer"]
 
@@ -107,7 +109,7 @@ class GatherScorer:
         flat: (K·(h+2)·(w+2),) or (K, (h+2)·(w+2)) from :func:`padded_similarity` (numpy or torch, any dtype).
         feature_hw: (h, w) of the feature map.
         vertices: (K, 3) mesh vertices (centred icosphere); normals: (K, 3) unit outward normals (default: the
-            normalised vertices). vertex_index: optional subset of rows to score with.
+            proxy's, ``meshpose.geometry.proxy``). vertex_index: optional subset of rows to score with.
         camera: VirtualCamera-like (``image_size``, ``focal_px``, ``distance``) or (S, focal_px, distance).
     """
 
@@ -118,7 +120,7 @@ class GatherScorer:
         size, focal, self.distance = camera_params(camera)
         self.sx, self.sy = focal * self.w / size, focal * self.h / size
         V = _like(vertices, self.flat)
-        N = V / xp.linalg.vector_norm(V, axis=-1, keepdims=True) if normals is None else _like(normals, self.flat)
+        N = _like(proxy_normals(to_numpy(V)) if normals is None else normals, self.flat)
         dev = device(self.flat)
         rows = xp.arange(V.shape[0], dtype=xp.int64, device=dev)
         if vertex_index is not None:          # score with these vertices only (rows of ``flat`` stay vertex k's)

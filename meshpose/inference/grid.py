@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-import torch.nn.functional as tnf
 
+from meshpose.geometry.proxy import proxy_normals
 from meshpose.geometry.so3 import pascal_pose_grid
 from meshpose.geometry.torch_pose import project_centred_t
 from meshpose.inference.gather import camera_params
@@ -50,7 +50,7 @@ def project_vertices(vertices: torch.Tensor, rotations: torch.Tensor, image_size
     grid = 2.0 * uv / image_size - 1.0
     with torch.no_grad():
         # front-facing ⇔ the outward normal n points at the camera centre: (R·n)·(0, 0, D) > n·V
-        unit = tnf.normalize(V, dim=-1)
+        unit = torch.as_tensor(proxy_normals(V.detach().cpu().numpy()), dtype=V.dtype, device=V.device)
         normals_z = torch.einsum("bj,kj->bk", rotations[..., 2, :], unit)
         front = normals_z * distance > (unit * V).sum(-1)
         inside = (grid > -1.0).all(-1) & (grid < 1.0).all(-1)

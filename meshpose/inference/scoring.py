@@ -98,7 +98,7 @@ def score_rotations(flat: torch.Tensor, feature_hw: tuple[int, int], vertices: t
     Args:
         flat: (K·(h+2)·(w+2),) or (K, (h+2)·(w+2)) from :func:`padded_similarity`.
         feature_hw: (h, w). vertices: (K, 3) float32; rotations: (..., 3, 3) mesh → camera.
-        camera: VirtualCamera-like or (S, focal_px, distance). normals: (K, 3) unit (default: normalised vertices).
+        camera: VirtualCamera-like or (S, focal_px, distance). normals: (K, 3) unit (default: the proxy's).
     Returns:
         (...) float32 scores — equal to :func:`score_poses` on a grid of the same rotations.
     """

@@ -21,6 +21,7 @@ from array_api_compat import array_namespace, device, is_torch_array
 from scipy.ndimage import maximum_filter
 
 from meshpose.geometry.pose import geodesic_distance, pascal_pose_to_rotmat, rotmat_to_pascal_pose
+from meshpose.geometry.proxy import proxy_normals
 from meshpose.inference.gather import GatherScorer, no_grad_for, padded_similarity, take_rows, to_numpy
 from meshpose.inference.refine import gradient_refine
 
@@ -101,7 +102,6 @@ class SearchTables:
               coarse_vertices: int = COARSE_VERTICES) -> SearchTables:
         """The tables of ``grid`` (its vertices (K, 3)) for (h, w) feature maps, as torch tensors on ``device``."""
         import torch
-        import torch.nn.functional as tnf
 
         from meshpose.inference.scoring import bilinear_cells
 
@@ -141,7 +141,8 @@ class SearchTables:
         keep = torch.arange(vmax, device=device)[None] < count[:, None]
         cells = torch.where(keep, nearest.gather(1, order), torch.zeros((), dtype=torch.int64, device=device))
         return cls(h, w, coarse_index, cells.contiguous(), count.to(torch.float32).clamp_min(1.0), subset, stride,
-                   offsets, coarse_shape, bool(wraps), math.radians(coarse_step), V, tnf.normalize(V, dim=-1))
+                   offsets, coarse_shape, bool(wraps), math.radians(coarse_step), V,
+                   torch.as_tensor(proxy_normals(V.cpu().numpy()), dtype=torch.float32, device=device))
 
     def as_numpy(self) -> SearchTables:
         """The same tables as numpy arrays (to store them, or to search numpy feature maps)."""

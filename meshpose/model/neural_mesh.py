@@ -22,6 +22,7 @@ import torch.nn.functional as F
 import trimesh
 from torch import nn
 
+from meshpose.geometry.proxy import proxy_normals
 from meshpose.model.camera import VirtualCamera
 
 __all__ = [
@@ -39,16 +40,21 @@ __all__ = [
 ]
 
 
-def make_icosphere(subdivisions: int = 3, radius: float = 0.55) -> tuple[np.ndarray, np.ndarray]:
-    """Geodesic polyhedron from ``trimesh.creation.icosphere``.
+def make_icosphere(subdivisions: int = 3, radius: float = 0.55,
+                   height: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Geodesic polyhedron from ``trimesh.creation.icosphere``, optionally flattened along the up axis (z).
 
+    Args:
+        subdivisions: s; radius: object units; height: the z semi-axis over ``radius`` (1 = the sphere; below 1
+            a spheroid closer to a low object such as a car, whose silhouette then bounds the object's height).
     Returns:
-        vertices: (K, 3) float32, mesh frame, all at distance ``radius`` from the origin
-            (K = 10·4^s + 2: 642 for s = 3).
+        vertices: (K, 3) float32, mesh frame, on the spheroid of horizontal radius ``radius`` and height
+            ``height·radius`` (K = 10·4^s + 2: 642 for s = 3).
         faces: (F, 3) int64, outward (counter-clockwise seen from outside) winding, F = 20·4^s.
     """
     mesh = trimesh.creation.icosphere(subdivisions=int(subdivisions), radius=float(radius))
-    return np.asarray(mesh.vertices, dtype=np.float32), np.asarray(mesh.faces, dtype=np.int64)
+    vertices = np.asarray(mesh.vertices, dtype=np.float64) * np.array([1.0, 1.0, float(height)])
+    return vertices.astype(np.float32), np.asarray(mesh.faces, dtype=np.int64)
 
 
 def vertex_neighbours(vertices: torch.Tensor, radius: float) -> torch.Tensor:
@@ -216,17 +222,18 @@ def vertex_visibility(vertices, faces, R, camera: VirtualCamera, tau: float = 0.
 
 
 def front_facing_visibility(vertices: torch.Tensor, R: torch.Tensor, camera: VirtualCamera) -> torch.Tensor:
-    """Analytic visibility of an origin-centred sphere's vertices: (B, K) bool.
+    """Analytic visibility of the vertices of an origin-centred sphere or spheroid: (B, K) bool.
 
-    A vertex V_k (normal V_k/‖V_k‖) is visible iff it faces the camera, ``V_k · (C − V_k) > 0`` with C the camera
-    centre in the mesh frame, and it projects inside the image. For the convex icosphere this equals the
-    depth test away from the silhouette (a fast path that needs no renderer).
+    A vertex V_k (outward normal n_k, ``meshpose.geometry.proxy``) is visible iff it faces the camera,
+    ``n_k · (C − V_k) > 0`` with C the camera centre in the mesh frame, and it projects inside the image. For the
+    convex proxy this equals the depth test away from the silhouette (a fast path that needs no renderer).
     """
     with torch.no_grad():
         R = R.float()
         vertices = vertices.to(R.device, torch.float32)
+        normals = torch.as_tensor(proxy_normals(vertices.cpu().numpy()), dtype=torch.float32, device=R.device)
         centre = camera.camera_center(R)  # (B, 3)
-        facing = (vertices[None] * (centre[:, None, :] - vertices[None])).sum(-1) > 0
+        facing = (normals[None] * (centre[:, None, :] - vertices[None])).sum(-1) > 0
         uv, _ = camera.project(vertices, R)
         return facing & camera.inside_image(uv)
 

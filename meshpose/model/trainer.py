@@ -80,6 +80,11 @@ class TrainConfig(BaseModel):
                           "0.55 spans 80 % of the image.")
     icosphere_subdivisions: int = Field(3, ge=0, le=6, description="Icosphere subdivisions (3 → 642 vertices).")
     icosphere_radius: float = Field(0.55, gt=0, description="Icosphere radius (object units; covers a unit object).")
+    proxy_height: float = Field(
+        1.0, gt=0, le=1, description="Height of the neural mesh's proxy over its radius: 1 = the paper's sphere; "
+                                     "below 1 a spheroid flattened along the up axis (z), whose silhouette bounds a "
+                                     "low object (a car) instead of a disk half empty above and below it. Needs "
+                                     "upright frames (orbit_calibration, or the object frame).")
     epochs: int = Field(20, ge=0, description="Passes over all training views.")
     batch_size: int = Field(16, ge=2, description="Views per step (BatchNorm needs ≥ 2).")
     lr: float = Field(1e-4, gt=0, description="Adam learning rate at the start of the schedule.")
@@ -178,7 +183,8 @@ class TrainResult:
         return ModelSettings(encoder=config.encoder, d=int(self.encoder.out_dim), stride=int(cam.feature_stride),
                              image_size=int(cam.image_size), focal_px=float(cam.focal_px),
                              distance=float(cam.distance), icosphere_radius=config.icosphere_radius,
-                             icosphere_subdivisions=config.icosphere_subdivisions, category=category, frame=frame)
+                             icosphere_subdivisions=config.icosphere_subdivisions,
+                             proxy_height=config.proxy_height, category=category, frame=frame)
 
 
 def resolve_device(device: str) -> torch.device:
@@ -306,7 +312,7 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
     encoder = encoder.to(device).to(memory_format=torch.channels_last)
     camera = make_camera(config, stride=encoder.stride)
     if bank is None:
-        vertices, faces = make_icosphere(config.icosphere_subdivisions, config.icosphere_radius)
+        vertices, faces = make_icosphere(config.icosphere_subdivisions, config.icosphere_radius, config.proxy_height)
         bank = NeuralMeshBank(num_meshes, vertices, faces, d=encoder.out_dim, seed=config.seed)
     if bank.dim != encoder.out_dim:
         raise ValueError(f"bank features have d={bank.dim}, the encoder outputs d={encoder.out_dim}")

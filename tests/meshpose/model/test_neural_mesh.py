@@ -3,9 +3,12 @@
 import math
 
 import numpy as np
+import pytest
 import torch
+import trimesh
 
 from meshpose.geometry.pose import pascal_pose_to_rotmat
+from meshpose.geometry.proxy import proxy_normals
 from meshpose.model.camera import VirtualCamera
 from meshpose.model.neural_mesh import (
     NeuralMeshBank,
@@ -69,6 +72,35 @@ def test_depth_test_equals_front_facing_on_the_sphere():
     assert (depth_vis == front).float().mean() > 0.97
     # The visible set is about the front-facing part of the sphere (a bit under half for a camera at 5 r/0.55).
     assert 0.4 < front.float().mean() < 0.5
+
+
+def test_spheroid_proxy_is_flattened_along_up_and_its_normals_are_the_surface_normals():
+    vertices, faces = make_icosphere(3, 0.55, height=0.5)
+    assert np.abs(vertices[:, 2]).max() == pytest.approx(0.275, rel=1e-3)
+    assert np.abs(vertices[:, :2]).max() == pytest.approx(0.55, rel=1e-3)
+    mesh = trimesh.Trimesh(vertices, faces, process=False)  # area-weighted vertex normals of the mesh itself
+    normals = proxy_normals(vertices)
+    assert (normals * mesh.vertex_normals).sum(1).min() > 0.999
+    # the radial direction is not the normal of a spheroid: it is off by up to about 20 degrees here
+    radial = vertices / np.linalg.norm(vertices, axis=1, keepdims=True)
+    assert (radial * mesh.vertex_normals).sum(1).min() < 0.95
+
+
+def test_depth_test_equals_front_facing_on_the_spheroid():
+    cam = VirtualCamera(128)
+    vertices, faces = (torch.tensor(x) for x in make_icosphere(3, 0.55, height=0.5))
+    R = random_rotations(12)
+    depth_vis = vertex_visibility(vertices, faces, R, cam, tau=0.05)
+    front = front_facing_visibility(vertices, R, cam)
+    normals = torch.as_tensor(proxy_normals(vertices.numpy()), dtype=torch.float32)
+    to_cam = cam.camera_center(R)[:, None] - vertices[None]
+    cos = (normals[None] * to_cam).sum(-1) / to_cam.norm(dim=-1)
+    away_from_limb = cos.abs() > 0.15
+    # every vertex facing the camera passes the depth test; near the thin rim the depth test (τ = 0.05) also
+    # passes some just past it, whose front surface lies within τ in front of them
+    assert depth_vis[front & away_from_limb].all()
+    assert torch.equal(depth_vis[cos > 0.35], front[cos > 0.35]) and not depth_vis[cos < -0.35].any()
+    assert (depth_vis == front).float().mean() > 0.96
 
 
 def test_tau_is_honoured_with_a_known_depth_map():
