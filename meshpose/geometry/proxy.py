@@ -10,6 +10,7 @@ proxy's parameters being carried beside its vertices.
 from __future__ import annotations
 
 import numpy as np
+from array_api_compat import array_namespace, device, is_torch_array
 
 __all__ = ["proxy_normals"]
 
@@ -17,16 +18,27 @@ __all__ = ["proxy_normals"]
 _SPHERE_TOLERANCE = 1e-4
 
 
-def proxy_normals(vertices) -> np.ndarray:
-    """(K, 3) float64 unit outward normals of the origin-centred ellipsoid through ``vertices`` (K, 3), object
-    units, mesh frame: ``(x/a², y/b², z/c²)`` normalised. Falls back to ``v/‖v‖`` (the sphere's normals) when the
-    fit is a sphere, or not an ellipsoid (fewer than 3 independent squared coordinates, a non-positive axis)."""
-    V = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-    radial = V / np.maximum(np.linalg.norm(V, axis=1, keepdims=True), 1e-12)
-    if len(V) < 3:
-        return radial
-    inverse_sq, _, rank, _ = np.linalg.lstsq(V * V, np.ones(len(V)), rcond=None)
+def proxy_normals(vertices):
+    """(K, 3) unit outward normals of the origin-centred ellipsoid through ``vertices`` (K, 3) float, object units,
+    mesh frame: ``(x/a², y/b², z/c²)`` normalised, in the vertices' array library (numpy or torch), dtype and device.
+
+    When the fit is a sphere — or not an ellipsoid (fewer than 3 independent squared coordinates, a non-positive
+    axis) — the normals are ``v/‖v‖``, computed in the vertices' own dtype: the sphere's exactly as before the proxy
+    could be anything else, so the default model's scores do not move by a bit.
+    """
+    xp = array_namespace(vertices)
+    V = xp.asarray(vertices)
+    V64 = np.asarray(to_host(V), dtype=np.float64).reshape(-1, 3)
+    inverse_sq, rank = np.ones(3), 0
+    if len(V64) >= 3:
+        inverse_sq, _, rank, _ = np.linalg.lstsq(V64 * V64, np.ones(len(V64)), rcond=None)
     if rank < 3 or np.any(inverse_sq <= 0) or np.ptp(inverse_sq) <= _SPHERE_TOLERANCE * inverse_sq.max():
-        return radial
-    n = V * inverse_sq
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        return V / xp.linalg.vector_norm(V, axis=-1, keepdims=True)
+    n = V64 * inverse_sq
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    return xp.asarray(n, dtype=V.dtype, device=device(V))
+
+
+def to_host(x) -> np.ndarray:
+    """A numpy or torch array (any device) as a numpy array on the CPU."""
+    return x.detach().cpu().numpy() if is_torch_array(x) else np.asarray(x)

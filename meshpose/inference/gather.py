@@ -120,7 +120,7 @@ class GatherScorer:
         size, focal, self.distance = camera_params(camera)
         self.sx, self.sy = focal * self.w / size, focal * self.h / size
         V = _like(vertices, self.flat)
-        N = _like(proxy_normals(to_numpy(V)) if normals is None else normals, self.flat)
+        N = proxy_normals(V) if normals is None else _like(normals, self.flat)
         dev = device(self.flat)
         rows = xp.arange(V.shape[0], dtype=xp.int64, device=dev)
         if vertex_index is not None:          # score with these vertices only (rows of ``flat`` stay vertex k's)

@@ -50,7 +50,7 @@ def project_vertices(vertices: torch.Tensor, rotations: torch.Tensor, image_size
     grid = 2.0 * uv / image_size - 1.0
     with torch.no_grad():
         # front-facing ⇔ the outward normal n points at the camera centre: (R·n)·(0, 0, D) > n·V
-        unit = torch.as_tensor(proxy_normals(V.detach().cpu().numpy()), dtype=V.dtype, device=V.device)
+        unit = proxy_normals(V)
         normals_z = torch.einsum("bj,kj->bk", rotations[..., 2, :], unit)
         front = normals_z * distance > (unit * V).sum(-1)
         inside = (grid > -1.0).all(-1) & (grid < 1.0).all(-1)

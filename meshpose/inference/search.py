@@ -141,8 +141,7 @@ class SearchTables:
         keep = torch.arange(vmax, device=device)[None] < count[:, None]
         cells = torch.where(keep, nearest.gather(1, order), torch.zeros((), dtype=torch.int64, device=device))
         return cls(h, w, coarse_index, cells.contiguous(), count.to(torch.float32).clamp_min(1.0), subset, stride,
-                   offsets, coarse_shape, bool(wraps), math.radians(coarse_step), V,
-                   torch.as_tensor(proxy_normals(V.cpu().numpy()), dtype=torch.float32, device=device))
+                   offsets, coarse_shape, bool(wraps), math.radians(coarse_step), V, proxy_normals(V))
 
     def as_numpy(self) -> SearchTables:
         """The same tables as numpy arrays (to store them, or to search numpy feature maps)."""

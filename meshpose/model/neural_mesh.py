@@ -231,7 +231,7 @@ def front_facing_visibility(vertices: torch.Tensor, R: torch.Tensor, camera: Vir
     with torch.no_grad():
         R = R.float()
         vertices = vertices.to(R.device, torch.float32)
-        normals = torch.as_tensor(proxy_normals(vertices.cpu().numpy()), dtype=torch.float32, device=R.device)
+        normals = proxy_normals(vertices)
         centre = camera.camera_center(R)  # (B, 3)
         facing = (normals[None] * (centre[:, None, :] - vertices[None])).sum(-1) > 0
         uv, _ = camera.project(vertices, R)
