@@ -5,6 +5,7 @@ For a view with visible vertex k (feature f_k sampled from the image, unit norm)
     logits_l = κ · f_k·θ_l                      for every vertex l of mesh y,  κ = 1/temperature
     logits_l = −1e5                             for l ∈ N_k (3-D neighbours of V_k, l ≠ k): excluded
     logits_c = κ · f_k·c + log(clutter_weight)  for every clutter feature c of the clutter bank
+    (optional) the front/back twin vertex of k once more, weighted twin_weight (``twins``)
     L_fg = mean over visible (view, k) of  −log softmax(logits)[k]
 
 The clutter offset follows NeMo's ``mask_remove_near(..., neg_weight)``: the logits matrix minus the mask,
@@ -43,6 +44,8 @@ def contrastive_vertex_loss(
     clutter: torch.Tensor | None = None,
     temperature: float = 0.07,
     clutter_weight: float = 0.005,
+    twins: torch.Tensor | None = None,
+    twin_weight: float = 0.0,
 ) -> torch.Tensor:
     """L_fg, averaged over the visible vertices of the batch.
 
@@ -55,6 +58,9 @@ def contrastive_vertex_loss(
         clutter: (M, d) float clutter features (detached inside), or None / empty.
         temperature: 1/κ.
         clutter_weight: w of the clutter logit offset log(w) (NeMo 0.005); 1.0 means no offset.
+        twins: (K,) int64 the front/back twin of each vertex (:func:`meshpose.model.neural_mesh.twin_vertices`);
+        twin_weight: w_t ≥ 0; the twin θ_twin[k] enters the denominator (1 + w_t) times instead of once, a hard
+            negative for the pose's half-turn twin. 0 (or twins None) = NeMo's loss.
     Returns:
         scalar tensor; 0 (with a graph to ``vertex_features``) when nothing is visible.
     """
@@ -77,6 +83,9 @@ def contrastive_vertex_loss(
     if clutter is not None and clutter.numel() > 0:
         clutter_logits = kappa * (anchors @ clutter.detach().to(anchors.dtype).t()) + math.log(clutter_weight)
         log_norm = torch.logaddexp(log_norm, torch.logsumexp(clutter_logits, dim=1))
+    if twins is not None and twin_weight > 0:
+        twin_logits = logits.gather(1, twins.to(logits.device)[vertex_idx][:, None])[:, 0]
+        log_norm = torch.logaddexp(log_norm, twin_logits + math.log(twin_weight))
     positive = logits.gather(1, vertex_idx[:, None])[:, 0]
     return (log_norm - positive).mean()
 

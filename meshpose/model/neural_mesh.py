@@ -28,6 +28,7 @@ from meshpose.model.camera import VirtualCamera
 __all__ = [
     "make_icosphere",
     "vertex_neighbours",
+    "twin_vertices",
     "NeuralMeshBank",
     "MeshVisibility",
     "get_rasterize",
@@ -67,6 +68,19 @@ def vertex_neighbours(vertices: torch.Tensor, radius: float) -> torch.Tensor:
     mask = dist < radius
     mask.fill_diagonal_(False)
     return mask
+
+
+def twin_vertices(vertices: torch.Tensor) -> torch.Tensor:
+    """(K,) int64: for each vertex V_k, the vertex nearest its front/back twin ``(−x, −y, z)`` — V_k turned 180°
+    about the up axis (z). At a pose R and its twin R·F (F that half-turn) vertex k and ``twin[k]`` project to the
+    same pixel, so a mesh whose θ_k and θ_twin[k] look alike cannot tell the object's front from its back. The
+    icosphere (and the spheroid) is symmetric under that half-turn, so the map is exact: a permutation.
+
+    Args:
+        vertices: (K, 3) float, mesh frame (z up).
+    """
+    turned = vertices.float() * torch.tensor([-1.0, -1.0, 1.0], device=vertices.device)
+    return torch.cdist(turned, vertices.float()).argmin(dim=1)
 
 
 class NeuralMeshBank(nn.Module):

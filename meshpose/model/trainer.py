@@ -51,6 +51,7 @@ from meshpose.model.neural_mesh import (
     momentum_update,
     sample_vertex_features,
     sphere_background_cells,
+    twin_vertices,
     vertex_neighbours,
 )
 
@@ -97,6 +98,10 @@ class TrainConfig(BaseModel):
     neighbour_radius: float = Field(
         0.1, ge=0, description="3-D neighbourhood N_k excluded from the negatives, as a fraction of the icosphere "
                                "radius (NeMo: 0.1 of the unit sphere).")
+    twin_negative_weight: float = Field(
+        0.0, ge=0, description="Extra weight of each vertex's front/back twin (the vertex turned 180° about up) "
+                               "among its negatives: the twin counts 1 + w times in the contrastive denominator, "
+                               "so a pose and its half-turn twin score apart. 0 = NeMo's loss.")
     clutter_per_image: int = Field(5, ge=0, description="Background feature cells sampled per image.")
     clutter_bank_size: int = Field(2560, ge=0, description="Size of the FIFO clutter-feature bank.")
     clutter_weight: float = Field(
@@ -320,6 +325,7 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
     vertices = bank.vertices
     sphere_radius = float(vertices.norm(dim=1).max())
     neighbours = vertex_neighbours(vertices, config.neighbour_radius * sphere_radius)
+    twins = twin_vertices(vertices) if config.twin_negative_weight > 0 else None
     clutter_bank = ClutterBank(config.clutter_bank_size, encoder.out_dim).to(device)
 
     images_t = torch.from_numpy(np.ascontiguousarray(images))  # (N, S, S, 3) uint8, CPU
@@ -394,7 +400,8 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
                 clutter = feature_map.new_zeros(b, 0, encoder.out_dim)
                 valid = torch.zeros(b, 0, dtype=torch.bool, device=device)
             fg = contrastive_vertex_loss(vertex_feats, theta, visible, neighbours, clutter_bank.features,
-                                         temperature=config.temperature, clutter_weight=config.clutter_weight)
+                                         temperature=config.temperature, clutter_weight=config.clutter_weight,
+                                         twins=twins, twin_weight=config.twin_negative_weight)
             bg = background_loss(clutter, theta, valid, weight=config.bg_weight) if clutter.shape[1] else fg * 0.0
             loss = fg + bg
 

@@ -22,14 +22,17 @@ def dot(a, b):
     return sum(x * y for x, y in zip(a, b, strict=True))
 
 
-def reference(f, theta, visible, excluded=(), clutter=(), weight=1.0):
-    """Mean over visible k of −log(e^{κ f_k·θ_k} / (Σ_{l ∉ N_k} e^{κ f_k·θ_l} + w Σ_c e^{κ f_k·c}))."""
+def reference(f, theta, visible, excluded=(), clutter=(), weight=1.0, twins=None, twin_weight=0.0):
+    """Mean over visible k of −log(e^{κ f_k·θ_k} / (Σ_{l ∉ N_k} e^{κ f_k·θ_l} + w Σ_c e^{κ f_k·c}
+    + w_t e^{κ f_k·θ_twin(k)}))."""
     losses = []
     for k, fk in enumerate(f):
         if not visible[k]:
             continue
         denom = sum(math.exp(KAPPA * dot(fk, th)) for l, th in enumerate(theta) if (k, l) not in excluded)
         denom += weight * sum(math.exp(KAPPA * dot(fk, c)) for c in clutter)
+        if twins is not None:
+            denom += twin_weight * math.exp(KAPPA * dot(fk, theta[twins[k]]))
         losses.append(-(KAPPA * dot(fk, theta[k]) - math.log(denom)))
     return sum(losses) / len(losses)
 
@@ -64,6 +67,19 @@ def test_neighbours_are_excluded():
         contrastive_vertex_loss(ft, tt, only0, nb).item(), rel=1e-12)
     assert contrastive_vertex_loss(ft, moved, only0).item() != pytest.approx(
         contrastive_vertex_loss(ft, tt, only0).item(), rel=1e-3)
+
+
+def test_twin_negative_counts_one_plus_w_times():
+    f, theta = toy()
+    ft, tt = as_tensors(f, theta)
+    twins = [2, 1, 0]  # vertex 1 is its own twin (on the up axis); 0 and 2 swap
+    visible = torch.ones(1, 3, dtype=torch.bool)
+    loss = contrastive_vertex_loss(ft, tt, visible, twins=torch.tensor(twins), twin_weight=5.0)
+    assert loss.item() == pytest.approx(reference(f, theta, [1, 1, 1], twins=twins, twin_weight=5.0), rel=1e-10)
+    assert loss.item() > contrastive_vertex_loss(ft, tt, visible).item()
+    # weight 0 is NeMo's loss exactly
+    assert contrastive_vertex_loss(ft, tt, visible, twins=torch.tensor(twins), twin_weight=0.0).item() == \
+        contrastive_vertex_loss(ft, tt, visible).item()
 
 
 def test_clutter_negatives_with_log_weight_offset():

@@ -18,6 +18,7 @@ from meshpose.model.neural_mesh import (
     momentum_update,
     sample_vertex_features,
     sphere_background_cells,
+    twin_vertices,
     vertex_neighbours,
     vertex_visibility,
 )
@@ -101,6 +102,15 @@ def test_depth_test_equals_front_facing_on_the_spheroid():
     assert depth_vis[front & away_from_limb].all()
     assert torch.equal(depth_vis[cos > 0.35], front[cos > 0.35]) and not depth_vis[cos < -0.35].any()
     assert (depth_vis == front).float().mean() > 0.96
+
+
+def test_twin_vertices_is_the_half_turn_about_up():
+    for height in (1.0, 0.5):
+        vertices = torch.tensor(make_icosphere(3, 0.55, height=height)[0])
+        twins = twin_vertices(vertices)
+        assert sorted(twins.tolist()) == list(range(len(vertices)))  # a permutation
+        torch.testing.assert_close(vertices[twins], vertices * torch.tensor([-1.0, -1.0, 1.0]))
+        assert torch.equal(twins[twins], torch.arange(len(vertices)))
 
 
 def test_tau_is_honoured_with_a_known_depth_map():
