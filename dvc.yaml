@@ -166,6 +166,7 @@ stages:
     - meshpose/checkpoints.py
     - meshpose/geometry/__init__.py
     - meshpose/geometry/pose.py
+    - meshpose/geometry/proxy.py
     - meshpose/geometry/so3.py
     - meshpose/geometry/torch_pose.py
     - meshpose/geometry/views.py
@@ -234,6 +235,7 @@ stages:
     - meshpose/checkpoints.py
     - meshpose/geometry/__init__.py
     - meshpose/geometry/pose.py
+    - meshpose/geometry/proxy.py
     - meshpose/geometry/so3.py
     - meshpose/geometry/torch_pose.py
     - meshpose/geometry/views.py
@@ -308,6 +310,7 @@ stages:
     - meshpose/checkpoints.py
     - meshpose/geometry/__init__.py
     - meshpose/geometry/pose.py
+    - meshpose/geometry/proxy.py
     - meshpose/geometry/so3.py
     - meshpose/geometry/torch_pose.py
     - meshpose/inference/__init__.py
@@ -381,6 +384,7 @@ stages:
     - meshpose/checkpoints.py
     - meshpose/geometry/__init__.py
     - meshpose/geometry/pose.py
+    - meshpose/geometry/proxy.py
     - meshpose/geometry/so3.py
     - meshpose/geometry/torch_pose.py
     - meshpose/imageio.py

@@ -1,6 +1,7 @@
 # params.yaml: the stage Configs' defaults <- a preset <- `--set` overrides, written by `pipeline`.
 # Edit values here or with `pipeline run --set section.key=value`; `pipeline run --preset NAME`
-# rebuilds the file from a preset. Each DVC stage tracks `base` and its own section(s).
+# rebuilds the file from a preset. Each DVC stage tracks `base` and its own section(s);
+# none tracks `executor`, which changes where objects are computed, not what.
 # preset: default
 base:
   seed: 0
@@ -88,6 +89,7 @@ train:
   camera_focal_px: null
   icosphere_subdivisions: 3
   icosphere_radius: 0.55
+  proxy_height: 1.0
   epochs: 6
   batch_size: 16
   lr: 0.0005
@@ -97,6 +99,7 @@ train:
   temperature: 0.07
   momentum: 0.9
   neighbour_radius: 0.1
+  twin_negative_weight: 0.0
   clutter_per_image: 5
   clutter_bank_size: 2560
   clutter_weight: 0.005
