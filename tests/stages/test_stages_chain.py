@@ -151,3 +151,25 @@ def test_train_merge_and_upper_bound_take_the_input_photo(chain, tmp_path):
     assert upper_bound.run(params, copy).counts["views"] == counts("upper_bound")["views"] + instances
     with pytest.raises(ConfigError, match="input_photo"):
         train.run(resolve_params("smoke", ["train.input_photo=true", "train.view_check=drop"]), copy)
+
+
+def test_a_flattened_proxy_and_twin_negatives_reach_every_model_and_the_evaluation(chain, tmp_path):
+    import shutil
+
+    from pipeline.params import resolve_params
+    from stages import evaluate, merge, train, upper_bound
+    from stages.base import Workspace
+
+    ws, _, _ = chain
+    copy = Workspace(tmp_path / "ws")
+    shutil.copytree(ws.root / "artifacts", copy.root / "artifacts")
+    params = resolve_params("smoke", ["train.proxy_height=0.5", "train.twin_negative_weight=5", "train.epochs=2",
+                                      "merge.finetune_epochs=1"])
+    for stage in (train, merge, upper_bound, evaluate):
+        stage.run(params, copy)
+    radius = params["train"]["icosphere_radius"]
+    for mesh in ("train/meshes.npz", "merge/category_mesh.npz", "upper_bound/category_mesh.npz"):
+        vertices = np.load(copy.root / "artifacts" / mesh)["vertices"]
+        np.testing.assert_allclose(np.abs(vertices).max(0), [radius, radius, 0.5 * radius], rtol=1e-3, err_msg=mesh)
+    metrics = json.loads((copy.root / "artifacts" / "metrics.json").read_text())
+    assert {"zero_annotation", "upper_bound"} <= set(metrics)
