@@ -23,12 +23,12 @@ def proxy_normals(vertices):
     mesh frame: ``(x/a², y/b², z/c²)`` normalised, in the vertices' array library (numpy or torch), dtype and device.
 
     When the fit is a sphere — or not an ellipsoid (fewer than 3 independent squared coordinates, a non-positive
-    axis) — the normals are ``v/‖v‖``, computed in the vertices' own dtype: the sphere's exactly as before the proxy
-    could be anything else, so the default model's scores do not move by a bit.
+    axis) — the normals are ``v/‖v‖`` computed in the vertices' own dtype: for the sphere, bit for bit the normals
+    the search used before the proxy could be a spheroid, so the default model's scores do not move.
     """
     xp = array_namespace(vertices)
     V = xp.asarray(vertices)
-    V64 = np.asarray(to_host(V), dtype=np.float64).reshape(-1, 3)
+    V64 = np.asarray(_to_host(V), dtype=np.float64).reshape(-1, 3)
     inverse_sq, rank = np.ones(3), 0
     if len(V64) >= 3:
         inverse_sq, _, rank, _ = np.linalg.lstsq(V64 * V64, np.ones(len(V64)), rcond=None)
@@ -39,6 +39,6 @@ def proxy_normals(vertices):
     return xp.asarray(n, dtype=V.dtype, device=device(V))
 
 
-def to_host(x) -> np.ndarray:
+def _to_host(x) -> np.ndarray:
     """A numpy or torch array (any device) as a numpy array on the CPU."""
     return x.detach().cpu().numpy() if is_torch_array(x) else np.asarray(x)
