@@ -235,17 +235,19 @@ def vertex_visibility(vertices, faces, R, camera: VirtualCamera, tau: float = 0.
     return compute_visibility(vertices, faces, R, camera, tau, render_size, rasterize_fn).visible
 
 
-def front_facing_visibility(vertices: torch.Tensor, R: torch.Tensor, camera: VirtualCamera) -> torch.Tensor:
+def front_facing_visibility(vertices: torch.Tensor, R: torch.Tensor, camera: VirtualCamera,
+                            normals: torch.Tensor | None = None) -> torch.Tensor:
     """Analytic visibility of the vertices of an origin-centred sphere or spheroid: (B, K) bool.
 
     A vertex V_k (outward normal n_k, ``meshpose.geometry.proxy``) is visible iff it faces the camera,
     ``n_k · (C − V_k) > 0`` with C the camera centre in the mesh frame, and it projects inside the image. For the
     convex proxy this equals the depth test away from the silhouette (a fast path that needs no renderer).
+    ``normals`` (K, 3): the proxy's, when the caller has them (the trainer fits them once, not every step).
     """
     with torch.no_grad():
         R = R.float()
         vertices = vertices.to(R.device, torch.float32)
-        normals = proxy_normals(vertices)
+        normals = proxy_normals(vertices) if normals is None else normals.to(R.device, torch.float32)
         centre = camera.camera_center(R)  # (B, 3)
         facing = (normals[None] * (centre[:, None, :] - vertices[None])).sum(-1) > 0
         uv, _ = camera.project(vertices, R)

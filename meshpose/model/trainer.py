@@ -32,6 +32,7 @@ import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
 
+from meshpose.geometry.proxy import proxy_normals
 from meshpose.model.augment import (
     augment_views,
     images_to_tensor,
@@ -339,6 +340,7 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
     else:
         visible_all = coverage_all = None
         static_background = sphere_background_cells(camera, sphere_radius, device=device)
+        normals = proxy_normals(vertices)  # fitted once: the geometry does not change during training
 
     backgrounds = (BackgroundAugmenter(images, config.background_aug, config.background_textures,
                                        seed=config.seed + 1, device=device)
@@ -390,7 +392,7 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
                     coverage = rotate_images(coverage[:, None], angles, fill=0.0)[:, 0]
                 background = coverage <= 1e-3
             else:
-                visible = front_facing_visibility(vertices, R, camera)
+                visible = front_facing_visibility(vertices, R, camera, normals)
                 background = static_background.expand(b, *static_background.shape)
             vertex_feats = sample_vertex_features(feature_map, uv, camera)
             theta = bank.features[ids]

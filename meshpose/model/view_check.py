@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from meshpose.geometry.proxy import proxy_normals
 from meshpose.inference.scoring import padded_similarity, score_rotations
 
 __all__ = ["UP", "twin_rotations", "view_twin_scores"]
@@ -51,8 +52,9 @@ def view_twin_scores(feature_maps: torch.Tensor, rotations, mesh_ids, mesh_featu
     ids = torch.as_tensor(mesh_ids, dtype=torch.long)
     h, w = feature_maps.shape[-2:]
     verts = torch.as_tensor(vertices, dtype=torch.float32).cpu()
+    normals = proxy_normals(verts)  # once for all views, not inside score_rotations per view
     scores = np.zeros((len(R), 2), np.float32)
     for j in range(len(R)):
         flat = padded_similarity(feature_maps[j].float().cpu(), mesh_features[ids[j]].float().cpu())
-        scores[j] = score_rotations(flat, (h, w), verts, both[j], camera).numpy()
+        scores[j] = score_rotations(flat, (h, w), verts, both[j], camera, normals).numpy()
     return scores[:, 0], scores[:, 1]
