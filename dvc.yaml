@@ -163,6 +163,7 @@ stages:
     - artifacts/superres
     - artifacts/segment
     - meshpose/__init__.py
+    - meshpose/arrays.py
     - meshpose/checkpoints.py
     - meshpose/geometry/__init__.py
     - meshpose/geometry/pose.py
@@ -232,6 +233,7 @@ stages:
     - artifacts/superres
     - artifacts/segment
     - meshpose/__init__.py
+    - meshpose/arrays.py
     - meshpose/checkpoints.py
     - meshpose/geometry/__init__.py
     - meshpose/geometry/pose.py
@@ -304,6 +306,7 @@ stages:
     - artifacts/generate
     - artifacts/superres
     - meshpose/__init__.py
+    - meshpose/arrays.py
     - meshpose/backends/__init__.py
     - meshpose/backends/onnx_session.py
     - meshpose/backends/superres.py
@@ -376,6 +379,7 @@ stages:
     - artifacts/segment
     - artifacts/prepare
     - meshpose/__init__.py
+    - meshpose/arrays.py
     - meshpose/backends/__init__.py
     - meshpose/backends/crop.py
     - meshpose/backends/onnx_export.py

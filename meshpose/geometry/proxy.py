@@ -10,7 +10,9 @@ proxy's parameters being carried beside its vertices.
 from __future__ import annotations
 
 import numpy as np
-from array_api_compat import array_namespace, device, is_torch_array
+from array_api_compat import array_namespace, device
+
+from meshpose.arrays import to_numpy
 
 __all__ = ["proxy_normals"]
 
@@ -28,7 +30,7 @@ def proxy_normals(vertices):
     """
     xp = array_namespace(vertices)
     V = xp.asarray(vertices)
-    V64 = np.asarray(_to_host(V), dtype=np.float64).reshape(-1, 3)
+    V64 = np.asarray(to_numpy(V), dtype=np.float64).reshape(-1, 3)
     inverse_sq, rank = np.ones(3), 0
     if len(V64) >= 3:
         inverse_sq, _, rank, _ = np.linalg.lstsq(V64 * V64, np.ones(len(V64)), rcond=None)
@@ -37,8 +39,3 @@ def proxy_normals(vertices):
     n = V64 * inverse_sq
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     return xp.asarray(n, dtype=V.dtype, device=device(V))
-
-
-def _to_host(x) -> np.ndarray:
-    """A numpy or torch array (any device) as a numpy array on the CPU."""
-    return x.detach().cpu().numpy() if is_torch_array(x) else np.asarray(x)

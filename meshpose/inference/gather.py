@@ -20,17 +20,11 @@ import math
 import numpy as np
 from array_api_compat import array_namespace, device, is_torch_array
 
+from meshpose.arrays import to_numpy
 from meshpose.geometry.proxy import proxy_normals
 
 __all__ = ["to_numpy", "take_rows", "no_grad_for", "camera_params", "clutter_similarity_map", "padded_similarity",
            "GatherScorer"]
-
-
-def to_numpy(x) -> np.ndarray:
-    """A numpy or torch array (any device) → numpy array on the CPU (no copy for numpy input)."""
-    if is_torch_array(x):
-        return x.detach().cpu().numpy()
-    return np.asarray(x)
 
 
 def take_rows(values, index):
