@@ -6,8 +6,9 @@
 
 Keeps merge's alignments but turns by 180° about up every one whose azimuth is off by more than 90°
 (bench_merge_alignment's error), averages the aligned instance features again and fine-tunes the category mesh
-on the merged views as merge does (train's settings from params, merge.finetune_epochs). Overwrites the
-workspace's artifacts/merge model folder: run it on a copy.
+on the merged views as merge does, with the default preset's train settings and merge.finetune_epochs (a
+workspace trained with other settings is fine-tuned with the defaults). Overwrites the workspace's
+artifacts/merge model folder: run it on a copy.
 """
 
 from __future__ import annotations
