@@ -7,19 +7,22 @@ export PYTHONUNBUFFERED := 1
 # torch's OpenMP workers spin-wait by default; on 2 shared cores that costs up to 6× (BENCHMARKS.md).
 export OMP_WAIT_POLICY := PASSIVE
 
-.PHONY: run test lint bench clean
+.PHONY: run test lint bench clean constraints
 
-$(VENV)/.installed: pyproject.toml
+# Every install takes the versions the documented numbers were measured with (constraints.txt says why).
+CONSTRAINTS := -c constraints.txt
+
+$(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	# torch first and pinned: this exact CPU build is on disk; nothing may pull another torch.
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e .
+	$(PY) -m pip install -q $(CONSTRAINTS) -e .
 	touch $@
 
 # The tests also exercise the Zero-1-to-3 exporter and the Ray executor: the `export` and `ray` extras.
 $(VENV)/.installed-dev: $(VENV)/.installed
-	$(PY) -m pip install -q -e '.[dev,export,ray]'
+	$(PY) -m pip install -q $(CONSTRAINTS) -e '.[dev,export,ray]'
 	touch $@
 
 run: $(VENV)/.installed
@@ -31,6 +34,11 @@ test: $(VENV)/.installed-dev
 
 lint: $(VENV)/.installed-dev
 	$(VENV)/bin/ruff check .
+
+# Pin what is installed now (after `pip install -U ...` in .venv); re-measure BENCHMARKS.md in the same change.
+constraints: $(VENV)/.installed-dev
+	{ sed -n '/^#/p' constraints.txt; $(PY) -m pip freeze --exclude-editable | grep -v '^torch=='; } > constraints.txt.new
+	mv constraints.txt.new constraints.txt
 
 clean:
 	rm -rf artifacts/*/ artifacts/.resume dvc.lock
