@@ -14,6 +14,7 @@ import time
 from typing import Any, ClassVar
 
 import numpy as np
+import torch
 from pydantic import Field
 
 from meshpose.inference.model import load_encoder, save_category_model
@@ -64,19 +65,8 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     features = merged.category_features.detach().cpu().float()
     rotations = np.asarray(merged.R_anchor_from_i, np.float64)
     chosen = [inst for inst in instances if merged.merged[inst.mesh_index]]
-    if cfg.finetune_epochs > 0 and sum(inst.num_views for inst in chosen) >= 2:  # BatchNorm needs 2 views
-        sets = view_sets(ws)
-        # P'_n = P_n·R*ᵀ (compose_view_rotations), applied inside stack_views as a frame change
-        verdicts = view_checks(ws)
-        images, _, view_rotations = stack_views(
-            ws, [sets[inst.object_id] for inst in chosen], calibration(ws),
-            frame_change=lambda i: rotations[chosen[i].mesh_index],
-            checks=(train_cfg.view_check, verdicts) if verdicts is not None else None,
-            photos=input_photos(ws, [inst.object_id for inst in chosen]) if train_cfg.input_photo else None)
-        # train's verdicts are applied above; the category mesh is not checked a second time
-        config = train_cfg.for_run(base.seed, base.device, epochs=cfg.finetune_epochs, view_check="none")
-        features, encoder = finetune_category_mesh(images, view_rotations, features, meshes.vertices, meshes.faces,
-                                                   encoder, config, "fine-tune category mesh")
+    features, encoder = finetune_category(ws, base, train_cfg, cfg.finetune_epochs, meshes, chosen, rotations,
+                                          features, encoder)
     outputs = save_category_model(out, encoder, settings.model_copy(update={"frame": "learned"}), meshes.vertices,
                                   meshes.faces, features.numpy(), meshes.clutter)
     rows = [AlignmentRow(object_id=inst.object_id, mesh_index=inst.mesh_index,
@@ -93,6 +83,37 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     return finish_stage(ws, STAGE, {"base": base.model_dump(), STAGE: cfg.model_dump(),
                                     "train": params.get("train", {})}, result, started,
                         {"alignments": AlignmentRow.SCHEMA_VERSION})
+
+
+def finetune_category(ws: Workspace, base: BaseConfig, train_cfg: TrainConfig, epochs: int, meshes,
+                      chosen: list, rotations: np.ndarray, features: torch.Tensor, encoder,
+                      label: str = "fine-tune category mesh") -> tuple[torch.Tensor, Any]:
+    """Train the category mesh and the encoder further on the chosen instances' views in the category frame.
+
+    Each view's pose is turned into the anchor frame, P'_n = P_n·R*ᵀ (``compose_view_rotations``, applied by
+    ``stack_views`` as a frame change); train's view-check verdicts and input photos are used as train used them
+    (the category mesh is not checked a second time).
+
+    Args:
+        meshes: train's instance meshes (``stages.catalog.models.instance_meshes``); chosen: those of its
+            instances to train on (the merged ones). rotations: (Y, 3, 3) float64 R_anchor_from_i by mesh index.
+        features: (K, d) float32 unit rows, the category mesh in the anchor frame; encoder: train's encoder.
+        epochs: fine-tune epochs (0: nothing is trained).
+    Returns:
+        (features (K, d) float32, encoder), unchanged when ``epochs`` is 0 or fewer than 2 views (BatchNorm) exist.
+    """
+    if epochs <= 0 or sum(inst.num_views for inst in chosen) < 2:
+        return features, encoder
+    sets = view_sets(ws)
+    verdicts = view_checks(ws)
+    images, _, view_rotations = stack_views(
+        ws, [sets[inst.object_id] for inst in chosen], calibration(ws),
+        frame_change=lambda i: rotations[chosen[i].mesh_index],
+        checks=(train_cfg.view_check, verdicts) if verdicts is not None else None,
+        photos=input_photos(ws, [inst.object_id for inst in chosen]) if train_cfg.input_photo else None)
+    config = train_cfg.for_run(base.seed, base.device, epochs=epochs, view_check="none")
+    return finetune_category_mesh(images, view_rotations, features, meshes.vertices, meshes.faces, encoder, config,
+                                  label)
 
 
 def _hypothesis_rank(label: str) -> int:

@@ -32,13 +32,15 @@ from meshpose.model.alignment import (
 )
 from meshpose.model.flip_labels import solve_flip_labels
 from meshpose.model.sphere_features import (
+    SphereNeighbourTable,
     aligned_features,
     as_float_tensor,
     rotation_distance_deg,
     unit_rows,
 )
 
-__all__ = ["MergeSettings", "MergeResult", "merge_faithful", "merge_robust", "merge_meshes", "compose_view_rotations"]
+__all__ = ["MergeSettings", "MergeResult", "merge_faithful", "merge_robust", "merge_meshes", "category_from_alignments",
+           "compose_view_rotations"]
 
 
 class MergeSettings(BaseModel):
@@ -408,6 +410,34 @@ def merge_meshes(vertices, features, strategy: str = "faithful", **kwargs) -> Me
     if strategy == "robust":
         return merge_robust(vertices, features, **kwargs)
     raise ValueError(f"strategy must be 'faithful' or 'robust', got {strategy!r}")
+
+
+def category_from_alignments(vertices, features, R_anchor_from_i, merged, anchor: int, mode: str = "idw",
+                             k: int = 4) -> torch.Tensor:
+    """The category mesh of given alignments: the anchor's rows plus every other merged mesh resampled into the
+    anchor frame, re-normalised — what :func:`merge_robust`'s running mean holds at its end (equal-weight mean).
+
+    For recomputing a merge with other alignments (e.g. a diagnostic that corrects some of them).
+
+    Args:
+        vertices: (K, 3) shared icosphere; features: (Y, K, d) unit rows, mesh i in its own frame.
+        R_anchor_from_i: (Y, 3, 3), X_anchor = R·X_i; merged: (Y,) bool, the meshes to average (the anchor always).
+        anchor: the mesh whose frame is the category frame. mode, k: resampling (the searcher's default).
+    Returns:
+        (K, d) float32 unit rows in the anchor frame, torch on the features' device.
+    """
+    F = _check_features(features)
+    R = np.asarray(R_anchor_from_i, np.float64)
+    keep = np.asarray(merged, bool)
+    if R.shape != (F.shape[0], 3, 3) or keep.shape != (F.shape[0],):
+        raise ValueError(f"need (Y, 3, 3) rotations and (Y,) merged flags for Y = {F.shape[0]} meshes, got "
+                         f"{R.shape} and {keep.shape}")
+    table = SphereNeighbourTable(as_float_tensor(vertices, F.device))
+    total = F[anchor].clone()
+    for i in np.flatnonzero(keep):
+        if i != anchor:
+            total = total + aligned_features(table.vertices, F[i], R[i], mode, k, table)
+    return unit_rows(total)
 
 
 # ============================================================================ poses and cycles

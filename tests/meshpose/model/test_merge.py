@@ -15,7 +15,13 @@ from meshpose.model.alignment import (
     search_alignment,
 )
 from meshpose.model.flip_labels import inconsistent_triplets, relative_rotation_cycle_errors, solve_flip_labels
-from meshpose.model.merge import compose_view_rotations, merge_faithful, merge_meshes, merge_robust
+from meshpose.model.merge import (
+    category_from_alignments,
+    compose_view_rotations,
+    merge_faithful,
+    merge_meshes,
+    merge_robust,
+)
 from meshpose.model.sphere_features import SphereNeighbourTable, interpolate_mesh_features
 
 
@@ -212,6 +218,27 @@ def test_robust_merge_is_deterministic_and_gates(vertices):
     np.testing.assert_array_equal(a.R_anchor_from_i, b.R_anchor_from_i)
     assert a.merged.tolist() == [True, True, False]
     assert deg(a.R_anchor_from_i[1], R1) < 5.0
+
+
+def test_category_from_alignments_is_the_robust_merges_category(vertices):
+    """Recomputed from the merge's own alignments, the category mesh is the one merge_robust grew; with one
+    alignment turned by 180° about up it differs (the diagnostic that corrects flips relies on both)."""
+    features, Qs = _decoy_meshes(vertices, Y=5)
+    robust = merge_robust(vertices, features, searcher=AlignmentSearcher(vertices, n_coarse=2000,
+                                                                          refine_samples=32))
+    again = category_from_alignments(vertices, features, robust.R_anchor_from_i, robust.merged, robust.anchor)
+    assert again.shape == robust.category_features.shape and again.dtype == torch.float32
+    np.testing.assert_allclose(again.numpy(), robust.category_features.numpy(), atol=1e-5)
+    turned = robust.R_anchor_from_i.copy()
+    turned[2] = flip_about_up(turned[2])
+    other = category_from_alignments(vertices, features, turned, robust.merged, robust.anchor)
+    assert float((other - again).abs().max()) > 0.1
+    left_out = robust.merged.copy()
+    left_out[3] = False
+    fewer = category_from_alignments(vertices, features, robust.R_anchor_from_i, left_out, robust.anchor)
+    assert float((fewer - again).abs().max()) > 0.01
+    with pytest.raises(ValueError, match="merged flags"):
+        category_from_alignments(vertices, features, robust.R_anchor_from_i[:3], robust.merged, robust.anchor)
 
 
 def test_merge_meshes_rejects_unknown_strategy(vertices):
