@@ -57,6 +57,7 @@ segment:
 generate:
   backend: emulator
   num_views: 84
+  view_grid: paper
   image_size: 128
   model_dir: null
   steps: 50

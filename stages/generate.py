@@ -43,6 +43,10 @@ class Config(StageConfig):
     SECTION: ClassVar[str] = STAGE
     backend: Literal["emulator", "zero123_onnx"] = Field("emulator", description="view generator")
     num_views: int = Field(84, ge=1, le=84, description="views per object from the paper's 12×7 grid")
+    view_grid: Literal["paper", "orbit"] = Field(
+        "paper", description="Δaz of the 12×7 grid: 'paper' = 0, ±15, ±30, ±45, ±60, ±90, 180 (11 of 12 within "
+                             "±90° of the input); 'orbit' = every 30° around the whole orbit (more views of the "
+                             "far side, where Zero-1-to-3 flips and hallucinates)")
     image_size: int = Field(128, ge=16, description="generated view side, pixels (Zero-1-to-3: 256)")
     model_dir: str | None = Field(None, description="zero123_onnx: the exported model folder")
     steps: int = Field(50, ge=1, description="zero123_onnx: DDIM steps")
@@ -79,7 +83,7 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     segments_table = ws.stage_dir("segment") / "segments.parquet"
     objects = training_segments(ws)
     require_usable(STAGE, len(objects), "segmented training objects")
-    deltas = paper_view_grid_deg(cfg.num_views)
+    deltas = paper_view_grid_deg(cfg.num_views, cfg.view_grid)
     if cfg.backend == "zero123_onnx" and not cfg.model_dir:
         raise ConfigError("generate.backend = 'zero123_onnx' needs generate.model_dir (an exported model folder; "
                           "see `pipeline export zero123`)")

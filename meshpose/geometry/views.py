@@ -14,10 +14,16 @@ from meshpose.geometry.pose import pascal_pose_to_rotmat
 
 PAPER_DELTA_AZIMUTH_DEG = (0.0, 15.0, -15.0, 30.0, -30.0, 45.0, -45.0, 60.0, -60.0, 90.0, -90.0, 180.0)
 PAPER_DELTA_ELEVATION_DEG = (0.0, 15.0, -15.0, 30.0, -30.0, 45.0, -45.0)
+# The same count of azimuths spread over the whole orbit: the paper's grid puts 11 of its 12 within ±90° of the
+# input, so an instance mesh's far half is trained from the Δaz = 180° column alone.
+ORBIT_DELTA_AZIMUTH_DEG = (0.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 120.0, -120.0, 150.0, -150.0, 180.0)
+VIEW_GRIDS = {"paper": PAPER_DELTA_AZIMUTH_DEG, "orbit": ORBIT_DELTA_AZIMUTH_DEG}
 
 __all__ = [
     "PAPER_DELTA_AZIMUTH_DEG",
     "PAPER_DELTA_ELEVATION_DEG",
+    "ORBIT_DELTA_AZIMUTH_DEG",
+    "VIEW_GRIDS",
     "paper_view_grid_deg",
     "zero123_pose_vector",
     "orbit_pose",
@@ -26,13 +32,20 @@ __all__ = [
 ]
 
 
-def paper_view_grid_deg(num_views: int = 84) -> np.ndarray:
+def paper_view_grid_deg(num_views: int = 84, azimuths: str = "paper") -> np.ndarray:
     """The paper's supplement grid (12 Δaz × 7 Δel), elevation-major, view 0 = (0, 0).
 
-    Returns (num_views, 2) float64 degrees [Δaz, Δel]; ``num_views < 84`` takes a spread subset
-    (evenly spaced indices of the full grid, always including view 0) for ablations.
+    Args:
+        num_views: ``< 84`` takes a spread subset (evenly spaced indices of the full grid, always including view 0)
+            for ablations.
+        azimuths: 'paper' = the paper's Δaz (0, ±15, ±30, ±45, ±60, ±90, 180); 'orbit' = 12 Δaz every 30° around
+            the whole orbit, with the paper's Δel (:data:`VIEW_GRIDS`).
+    Returns:
+        (num_views, 2) float64 degrees [Δaz, Δel].
     """
-    grid = np.array([(az, el) for el in PAPER_DELTA_ELEVATION_DEG for az in PAPER_DELTA_AZIMUTH_DEG])
+    if azimuths not in VIEW_GRIDS:
+        raise ValueError(f"azimuths must be one of {sorted(VIEW_GRIDS)}, got {azimuths!r}")
+    grid = np.array([(az, el) for el in PAPER_DELTA_ELEVATION_DEG for az in VIEW_GRIDS[azimuths]])
     if num_views >= len(grid):
         return grid
     if num_views < 1:

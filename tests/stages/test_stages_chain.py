@@ -173,3 +173,23 @@ def test_a_flattened_proxy_and_twin_negatives_reach_every_model_and_the_evaluati
         np.testing.assert_allclose(np.abs(vertices).max(0), [radius, radius, 0.5 * radius], rtol=1e-3, err_msg=mesh)
     metrics = json.loads((copy.root / "artifacts" / "metrics.json").read_text())
     assert {"zero_annotation", "upper_bound"} <= set(metrics)
+
+
+def test_the_orbit_view_grid_reaches_the_view_sets(chain, tmp_path):
+    import shutil
+
+    from meshpose.geometry.views import paper_view_grid_deg
+    from pipeline.params import resolve_params
+    from stages import generate
+    from stages.base import Workspace
+    from stages.catalog.views import view_sets
+
+    ws, params, _ = chain
+    copy = Workspace(tmp_path / "ws")
+    shutil.copytree(ws.root / "artifacts", copy.root / "artifacts")
+    generate.run(resolve_params("smoke", ["generate.view_grid=orbit"]), copy)
+    n = params["generate"]["num_views"]
+    for default, orbit in zip(view_sets(ws, "generate").values(), view_sets(copy, "generate").values(), strict=True):
+        np.testing.assert_array_equal(orbit.deltas_deg, paper_view_grid_deg(n, "orbit"))
+        far = [int(np.sum(np.abs(vs.deltas_deg[:, 0]) > 90)) for vs in (default, orbit)]
+        assert far[1] > far[0], far                          # more views of the far side than the paper's grid
