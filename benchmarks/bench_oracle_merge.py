@@ -1,7 +1,7 @@
 """What the merge's front/back flips cost: redo merge with each flipped alignment turned right by the ground truth
 (diagnostic; reads ground truth — never a pipeline stage).
 
-    python benchmarks/bench_oracle_merge.py WORKSPACE   # a workspace merge has run in; then
+    python benchmarks/bench_oracle_merge.py WORKSPACE [--finetune-epochs N]   # a workspace merge has run in; then
     python benchmarks/run_chain.py --workspace WORKSPACE ... --from evaluate
 
 Keeps merge's alignments but turns by 180° about up every one whose azimuth is off by more than 90°
@@ -36,6 +36,7 @@ from stages.merge import finetune_category
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("workspace")
+    ap.add_argument("--finetune-epochs", type=int, default=None, help="instead of merge's merge.finetune_epochs")
     args = ap.parse_args()
     ws = Workspace(Path(args.workspace))
     params = stage_config(ws, "merge")
@@ -53,9 +54,10 @@ def main() -> None:
     anchor = int(read_manifest(ws.stage_dir("merge") / "manifest.json").counts["anchor"])
     category = category_from_alignments(meshes.vertices, meshes.features, R, merged, anchor)
     encoder, settings = load_encoder(meshes.encoder_path)
+    epochs = int(params["merge"]["finetune_epochs"]) if args.finetune_epochs is None else args.finetune_epochs
     chosen = [inst for inst in meshes.instances if merged[inst.mesh_index]]
     category, encoder = finetune_category(ws, BaseConfig.from_params(params), section_as(params, "train", TrainConfig),
-                                          int(params["merge"]["finetune_epochs"]), meshes, chosen, R, category,
+                                          epochs, meshes, chosen, R, category,
                                           encoder, "fine-tune category mesh (oracle flips)")
     save_category_model(ws.stage_dir("merge"), encoder, settings.model_copy(update={"frame": "learned"}),
                         meshes.vertices, meshes.faces, category.detach().cpu().float().numpy(), meshes.clutter)
