@@ -3,7 +3,7 @@
 
     python benchmarks/bench_domain_gap.py WORKSPACE [WORKSPACE ...] [--protocols upper_bound]   # after evaluate
 
-For each test image it estimates the pose twice with each trained model (the upper bound's; the zero-annotation
+For each test image it estimates the pose three times with each trained model (the upper bound's; the zero-annotation
 category mesh's, aligned by every choice of the aligner image as evaluate's headline): once from the photo's known
 crop (what evaluate scores) and once from an exact render of the same hidden shape at the same true pose by the
 emulator's renderer (``meshpose.synth.render_views``: flat paint on white, no specular light, shadow, noise or
