@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from meshpose.geometry.proxy import proxy_normals
-from meshpose.inference.gather import GatherScorer, padded_similarity
+from meshpose.inference.gather import padded_similarity
 from meshpose.inference.model import load_category_model
 from meshpose.inference.predictor import PoseEstimator, SearchSettings
+from meshpose.inference.scoring import score_rotations
 from meshpose.metrics import acc30_over_aligners, alignment_from_one, rotation_errors_deg, stack_hypotheses
 from meshpose.synth import Shape, render_views
 from schemas.npz import read_npz
@@ -67,11 +67,9 @@ def true_pose_wins(estimator: PoseEstimator, feature_map, R_pred: np.ndarray, R_
     clutter = estimator.clutter if estimator.search.background_weight > 0 and len(estimator.clutter) else None
     fmap = np.asarray(feature_map, np.float32)
     flat = padded_similarity(fmap, estimator.features, clutter, estimator.search.background_weight)
-    vertices = np.asarray(estimator.model.vertices, np.float32)
-    scorer = GatherScorer(flat, fmap.shape[1:], vertices, estimator.camera, proxy_normals(vertices))
-    turns = Rotation.from_rotvec(_ball(512, np.radians(10.0))).as_matrix()
-    near = np.concatenate([R_true[None], turns @ R_true])
-    scores = np.asarray(scorer(np.concatenate([near, R_pred[None]]).astype(np.float32)))
+    near = np.concatenate([R_true[None], NEAR_TURNS @ R_true])
+    scores = np.asarray(score_rotations(flat, fmap.shape[1:], np.asarray(estimator.model.vertices, np.float32),
+                                        np.concatenate([near, R_pred[None]]).astype(np.float32), estimator.camera))
     return bool(scores[:-1].max() > scores[-1])
 
 
@@ -82,17 +80,24 @@ def _ball(n: int, radius: float) -> np.ndarray:
     return v / np.linalg.norm(v, axis=1, keepdims=True) * radius * rng.random((n, 1)) ** (1 / 3)
 
 
+NEAR_TURNS = Rotation.from_rotvec(_ball(512, np.radians(10.0))).as_matrix()  # (512, 3, 3), within 10° of identity
+
+
 def report(ws: Workspace, protocols: list[str]) -> list[str]:
     base = stage_config(ws, "evaluate")
     tests = test_set(ws, base["base"]["category"])
     search = SearchSettings.from_section(base["evaluate"])
-    lines = []
+    lines, inputs_by_camera = [], {}
     for protocol in protocols:
         stage = MODELS[protocol]
         estimator = PoseEstimator(load_category_model(model_folder(ws, stage)), search)
-        inputs = {"photo (known crop)": tests.known_crops(estimator.camera),
-                  "exact render": exact_renders(ws, tests, estimator.camera),
-                  "render, seen shape": exact_renders(ws, tests, estimator.camera, "training")}
+        cam = estimator.camera
+        key = (cam.image_size, cam.focal_px, cam.distance)
+        if key not in inputs_by_camera:  # the models share a camera, so their inputs are made once
+            inputs_by_camera[key] = {"photo (known crop)": tests.known_crops(cam),
+                                     "exact render": exact_renders(ws, tests, cam),
+                                     "render, seen shape": exact_renders(ws, tests, cam, "training")}
+        inputs = inputs_by_camera[key]
         for name, crops in inputs.items():
             maps = estimator.model.feature_maps(crops)
             R = stack_hypotheses(estimator.estimate_maps(maps))[:, 0]
