@@ -64,9 +64,8 @@ def true_pose_wins(estimator: PoseEstimator, feature_map, R_pred: np.ndarray, R_
     """Whether the search's own score (similarity less the clutter term) is higher near the true rotation (its
     best of 512 rotations within 10°, since the prediction is a refined local maximum) than at the predicted one:
     True = the search missed a better pose; False = the features prefer the wrong one."""
-    clutter = estimator.clutter if estimator.search.background_weight > 0 and len(estimator.clutter) else None
     fmap = np.asarray(feature_map, np.float32)
-    flat = padded_similarity(fmap, estimator.features, clutter, estimator.search.background_weight)
+    flat = padded_similarity(fmap, estimator.features, estimator.search_clutter, estimator.search.background_weight)
     near = np.concatenate([R_true[None], NEAR_TURNS @ R_true])
     scores = np.asarray(score_rotations(flat, fmap.shape[1:], np.asarray(estimator.model.vertices, np.float32),
                                         np.concatenate([near, R_pred[None]]).astype(np.float32), estimator.camera))

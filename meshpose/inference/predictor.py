@@ -355,15 +355,18 @@ class PoseEstimator:
         top_k = self.search.top_k if top_k is None else int(top_k)
         return [sorted(self._search(fmap, top_k), key=lambda h: -h.score) for fmap in maps]
 
+    @property
+    def search_clutter(self) -> np.ndarray | None:
+        """(C, d) float32 clutter features the fast search's score subtracts (weighted by
+        ``search.background_weight``), or None when that term is off or the model has no clutter bank."""
+        return self.clutter if self.search.background_weight > 0 and len(self.clutter) else None
+
     def _search(self, fmap, top_k: int) -> list[PoseHypothesis]:
         if self.search.mode == "fast":
             from meshpose.inference.search import estimate_pose
 
-            clutter = None
-            if self.search.background_weight > 0 and len(self.clutter):
-                clutter = self.clutter
             return estimate_pose(fmap, self.model.vertices, self.features, self.camera, self.grid, top_k=top_k,
-                                 refine_steps=self.search.refine_steps, clutter_features=clutter,
+                                 refine_steps=self.search.refine_steps, clutter_features=self.search_clutter,
                                  background_weight=self.search.background_weight)
         import torch
 
