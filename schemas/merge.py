@@ -16,7 +16,7 @@ from schemas.npz import ArraySpec, NpzSpec, read_npz, write_npz
 class AlignmentRow(BaseModel):
     """artifacts/merge/alignments.parquet: R* of each instance mesh into the category frame."""
 
-    SCHEMA_VERSION: ClassVar[int] = 1
+    SCHEMA_VERSION: ClassVar[int] = 2
     object_id: ObjectId
     mesh_index: int
     rotation: Rotation9 = Field(description="R_category_from_instance: X_category = R·X_instance")
@@ -24,6 +24,8 @@ class AlignmentRow(BaseModel):
     feature_distance: float = Field(description="mean L2 distance of aligned unit features, in [0, 2]")
     merged: bool = Field(description="feature_distance < tau_merge: the mesh joined the category mesh")
     hypothesis: int = Field(default=0, description="which of the mesh's hypotheses won (0 = best search score)")
+    hull_flipped: bool = Field(default=False, description="merge.hull_flips turned the feature alignment 180° "
+                                                           "about up (rotation is the turned one)")
 
 
 CATEGORY_MESH_NPZ = NpzSpec("category neural mesh", {

@@ -3,7 +3,9 @@
 For each mesh i: R* = R_category_from_i by a rotation search over its vertex features; merged when the aligned
 feature distance is below τ_merge; then the category mesh keeps training on the merged instances' views with
 poses P'_n = P_n·R*ᵀ (the paper's P_n·R*, see meshpose.model.merge.compose_view_rotations), with train's view
-check applied (its flagged views left out or turned, as train did). Writes a category
+check applied (its flagged views left out or turned, as train did). With ``hull_flips`` the front/back of every
+merged alignment is decided again by the instances' carved visual hulls (meshpose.model.hull_flips) before the
+features are averaged. Writes a category
 model folder (``schemas.model``): evaluate scores it, ``pipeline predict`` uses it. Like train, it never reads
 ground truth.
 """
@@ -18,8 +20,12 @@ import torch
 from pydantic import Field
 
 from meshpose.inference.model import load_encoder, save_category_model
-from meshpose.model.merge import MergeSettings
+from meshpose.model.alignment import flip_about_up
+from meshpose.model.hull_flips import hull_flip_labels
+from meshpose.model.merge import MergeSettings, category_from_alignments
+from meshpose.model.orbit_calibration import view_silhouettes
 from meshpose.model.trainer import TrainConfig, finetune_category_mesh
+from meshpose.model.visual_hull import hull_points
 from schemas.manifest import StageManifest
 from schemas.merge import AlignmentRow
 from schemas.parquet import write_rows
@@ -46,6 +52,10 @@ class Config(StageConfig, MergeSettings):
 
     SECTION: ClassVar[str] = STAGE
     anchor: int | None = Field(None, ge=0, description="anchor mesh index; None = drawn from the seed (paper)")
+    hull_flips: bool = Field(False, description="decide each merged alignment's front/back (as is, or turned 180° "
+                                                "about up) by registering the instances' carved visual hulls "
+                                                "(meshpose.model.hull_flips) instead of trusting the features; "
+                                                "false = the paper")
 
 
 def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> StageManifest:
@@ -64,6 +74,12 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     merged = cfg.merge(meshes.vertices, meshes.features, anchor)
     features = merged.category_features.detach().cpu().float()
     rotations = np.asarray(merged.R_anchor_from_i, np.float64)
+    turned = hull_front_back(ws, meshes, settings, rotations, merged.merged, anchor) if cfg.hull_flips \
+        else np.zeros(num, bool)
+    if turned.any():
+        rotations = np.where(turned[:, None, None], flip_about_up(rotations), rotations)
+        features = category_from_alignments(meshes.vertices, meshes.features, rotations, merged.merged,
+                                            anchor).detach().cpu().float()
     chosen = [inst for inst in instances if merged.merged[inst.mesh_index]]
     features, encoder = finetune_category(ws, base, train_cfg, cfg.finetune_epochs, meshes, chosen, rotations,
                                           features, encoder)
@@ -74,15 +90,39 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
                          score=float(merged.scores[inst.mesh_index]),
                          feature_distance=float(merged.feature_distances[inst.mesh_index]),
                          merged=bool(merged.merged[inst.mesh_index]),
-                         hypothesis=_hypothesis_rank(merged.hypothesis_won[inst.mesh_index]))
+                         hypothesis=_hypothesis_rank(merged.hypothesis_won[inst.mesh_index]),
+                         hull_flipped=bool(turned[inst.mesh_index]))
             for inst in instances]
     write_rows(out / "alignments.parquet", rows, AlignmentRow)
     result = StageResult(inputs=[ws.stage_dir("train") / "meshes.npz", meshes.encoder_path],
                          outputs=[*outputs, out / "alignments.parquet"])
-    result.counts = {"instances": num, "merged": int(np.sum(merged.merged)), "anchor": anchor}
+    result.counts = {"instances": num, "merged": int(np.sum(merged.merged)), "anchor": anchor,
+                     "hull_flipped": int(turned.sum())}
     return finish_stage(ws, STAGE, {"base": base.model_dump(), STAGE: cfg.model_dump(),
                                     "train": params.get("train", {})}, result, started,
                         {"alignments": AlignmentRow.SCHEMA_VERSION})
+
+
+def hull_front_back(ws: Workspace, meshes, settings, rotations: np.ndarray, merged: np.ndarray,
+                    anchor: int) -> np.ndarray:
+    """Which merged alignments to turn 180° about up so that the instances' visual hulls agree front/back.
+
+    Each merged instance's hull is carved from its views' silhouettes at its training poses (train's orbit
+    calibration when it ran, else the nominal poses; all views, train's view check aside) with the virtual
+    camera of ``settings`` (the encoder's ``ModelSettings``), and moved into the anchor frame by its alignment.
+    rotations: (Y, 3, 3) float64 R_anchor_from_i by mesh index; merged: (Y,) bool. Returns (Y,) bool.
+    """
+    sets = view_sets(ws)
+    calibrated = calibration(ws)
+    points = [np.zeros((0, 3))] * len(rotations)
+    for inst in meshes.instances:
+        if merged[inst.mesh_index]:
+            images, _, view_rotations = stack_views(ws, [sets[inst.object_id]], calibrated)
+            hull = hull_points(view_silhouettes(images), view_rotations, settings.image_size, settings.focal_px,
+                               settings.distance)
+            points[inst.mesh_index] = hull @ rotations[inst.mesh_index].T
+    flips, _ = hull_flip_labels(points, anchor)
+    return flips
 
 
 def finetune_category(ws: Workspace, base: BaseConfig, train_cfg: TrainConfig, epochs: int, meshes,

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 from meshpose.geometry.torch_pose import project_centred_t
 
-__all__ = ["VisualHull", "hull_extent", "known_pose_scale"]
+__all__ = ["VisualHull", "hull_extent", "hull_points", "known_pose_scale"]
 
 
 class VisualHull:
@@ -84,6 +84,23 @@ def hull_extent(hull: VisualHull, rotations: torch.Tensor, keep_fraction: float)
     pts = hull.voxels[kept]
     voxel = float(hull.voxels[1, 2] - hull.voxels[0, 2])
     return float((pts.max(0).values - pts.min(0).values).max()) + voxel
+
+
+def hull_points(masks: np.ndarray, rotations, image_size: int, focal_px: float, distance: float, grid: int = 40,
+                extent: float = 0.6, keep_fraction: float = 0.9) -> np.ndarray:
+    """Centres of the robust visual hull's voxels: the shape a view set's silhouettes carve at known poses.
+
+    Args:
+        masks: (M, S', S') bool silhouettes; rotations: (M, 3, 3) frame → camera of the virtual camera
+            (image_size, focal_px, distance).
+        grid, extent: ``grid`` voxels per side over ``[−extent, extent]³`` (object units; 0.6 holds a unit object
+            with a margin); keep_fraction: a voxel is kept inside at least this share of the silhouettes.
+    Returns:
+        (P, 3) float64 points in the rotations' frame, P ≥ 0.
+    """
+    hull = VisualHull(masks, image_size, focal_px, distance, grid=grid, extent=extent)
+    kept, _ = hull.hull(torch.as_tensor(np.asarray(rotations, np.float64)), 1.0, keep_fraction)
+    return hull.voxels[kept].numpy()
 
 
 def known_pose_scale(masks: np.ndarray, rotations, image_size: int, focal_px: float, distance: float,

@@ -1,0 +1,92 @@
+"""Front/back labelling of aligned instances from the shapes their views carve (an improvement over the paper).
+
+The feature alignment of instance meshes (meshpose.model.merge) is right up to a half turn about up and folds
+the relative azimuth of two instances into ±90°: an instance mesh is learnt best on the side its input camera
+faced, and two meshes agree most when those sides overlap (BENCHMARKS.md, "where the front/back errors come
+from"). The silhouettes of an instance's views, at its training poses, carve its visual hull
+(meshpose.model.visual_hull), and a category's shape is rarely front/back symmetric: a car's cabin sits behind
+its middle and its windscreen slopes more than its rear window; an aeroplane's wings sit ahead of its tail. The
+hull is also blind to paint, where the features' fold comes from.
+
+For every pair of instances, their hulls in the anchor frame are registered by ICP (trimesh) twice: from the
+alignments as they are, and with the second hull turned 180° about up; the one left closer (symmetric chamfer
+distance) says whether the pair's alignments agree front/back. ICP absorbs the alignments' small tilt and shift
+errors, which would otherwise favour "as is". A joint labelling of all instances (the Z2 synchronisation of
+meshpose.model.flip_labels, anchor fixed) turns the pairwise verdicts into one flip per instance. No ground
+truth is read.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from meshpose.model.alignment import flip_about_up
+from meshpose.model.flip_labels import solve_flip_labels
+
+__all__ = ["chamfer_distance", "pair_flip_costs", "hull_flip_labels"]
+
+
+def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Symmetric chamfer distance: mean nearest-neighbour distance a→b plus b→a. a: (P, 3), b: (Q, 3), units of
+    the points."""
+    return float(cKDTree(b).query(a)[0].mean() + cKDTree(a).query(b)[0].mean())
+
+
+def pair_flip_costs(points_a: np.ndarray, points_b: np.ndarray, up=(0.0, 0.0, 1.0),
+                    max_iterations: int = 30) -> np.ndarray:
+    """Chamfer distance left between hull a and hull b after ICP (rigid, no scale, no reflection) from b as it is
+    and from b turned 180° about ``up`` through the origin.
+
+    Args:
+        points_a, points_b: (P, 3), (Q, 3) float hull points, both in the anchor frame (origin = object centre).
+        up: (3,) the frame's up axis.
+    Returns:
+        (2,) float64 [as is, turned] distances (object units); the smaller one is the better front/back guess.
+    """
+    a, b = np.asarray(points_a, np.float64), np.asarray(points_b, np.float64)
+    costs = np.empty(2)
+    for k, start in enumerate((np.eye(3), flip_about_up(np.eye(3), up))):
+        initial = np.eye(4)
+        initial[:3, :3] = start
+        _, moved, _ = trimesh.registration.icp(b, a, initial=initial, max_iterations=max_iterations,
+                                               reflection=False, translation=True, scale=False)
+        costs[k] = chamfer_distance(a, moved)
+    return costs
+
+
+def hull_flip_labels(points: Sequence[np.ndarray], anchor: int, up=(0.0, 0.0, 1.0),
+                     max_iterations: int = 30) -> tuple[np.ndarray, np.ndarray]:
+    """Which instances to turn 180° about up so that all hulls agree front/back with the anchor's.
+
+    Args:
+        points: Y arrays (P_i, 3) float, each instance's hull points in the anchor frame (its alignment applied);
+            an empty array leaves that instance out (never flipped).
+        anchor: index of the instance whose frame is kept.
+    Returns:
+        flips: (Y,) bool, True where the instance's alignment should be turned (R ← F·R, ``flip_about_up``);
+        costs: (Y, Y, 2) float64 pairwise [as is, turned] chamfer distances (NaN where not computed).
+    """
+    Y = len(points)
+    costs = np.full((Y, Y, 2), np.nan)
+    usable = [i for i in range(Y) if len(points[i]) > 0]
+    if anchor not in usable:
+        return np.zeros(Y, bool), costs
+    order = [anchor] + [i for i in usable if i != anchor]   # solve_flip_labels fixes node 0
+    n = len(order)
+    agreement = np.zeros((n, 2, n, 2))
+    for p in range(n):
+        for q in range(p + 1, n):
+            i, j = order[p], order[q]
+            c = pair_flip_costs(points[i], points[j], up, max_iterations)
+            costs[i, j] = costs[j, i] = c
+            for a in (0, 1):
+                for b in (0, 1):
+                    agreement[p, a, q, b] = agreement[q, b, p, a] = -c[a ^ b]
+    labels = solve_flip_labels(agreement) if n > 1 else np.zeros(1, np.int64)
+    flips = np.zeros(Y, bool)
+    flips[order] = labels.astype(bool)
+    return flips, costs
