@@ -126,6 +126,7 @@ merge:
   top_k: 3
   finetune_epochs: 2
   anchor: null
+  hull_flips: false
 upper_bound:
   enabled: true
 evaluate:

@@ -193,3 +193,46 @@ def test_the_orbit_view_grid_reaches_the_view_sets(chain, tmp_path):
         np.testing.assert_array_equal(orbit.deltas_deg, paper_view_grid_deg(n, "orbit"))
         far = [int(np.sum(np.abs(vs.deltas_deg[:, 0]) > 90)) for vs in (default, orbit)]
         assert far[1] > far[0], far                          # more views of the far side than the paper's grid
+
+
+def test_hull_flips_turn_the_alignments_they_pick_and_average_the_meshes_again(chain, tmp_path, monkeypatch):
+    import shutil
+
+    from meshpose.model.alignment import flip_about_up
+    from meshpose.model.merge import category_from_alignments
+    from pipeline.params import resolve_params
+    from stages import merge
+    from stages.base import Workspace
+    from stages.catalog.models import instance_meshes
+
+    ws, _, _ = chain
+    copy = Workspace(tmp_path / "ws")
+    shutil.copytree(ws.root / "artifacts", copy.root / "artifacts")
+    plain = merge.run(resolve_params("smoke", ["merge.finetune_epochs=0"]), copy)
+    before = {r.mesh_index: r for r in read_rows(copy.stage_dir("merge") / "alignments.parquet", AlignmentRow)}
+    anchor = plain.counts["anchor"]
+    turn = next(i for i, r in before.items() if r.merged and i != anchor)
+    seen = {}
+
+    def pick(points, anchor_index):
+        seen.update(points=points, anchor=anchor_index)
+        flips = np.zeros(len(points), bool)
+        flips[turn] = True
+        return flips, None
+
+    monkeypatch.setattr(merge, "hull_flip_labels", pick)
+    counts = merge.run(resolve_params("smoke", ["merge.finetune_epochs=0", "merge.hull_flips=true"]), copy).counts
+    after = {r.mesh_index: r for r in read_rows(copy.stage_dir("merge") / "alignments.parquet", AlignmentRow)}
+    assert seen["anchor"] == anchor and counts["hull_flipped"] == 1
+    assert all(len(p) > 100 for i, p in enumerate(seen["points"]) if before[i].merged)  # every merged hull carved
+    R = np.stack([np.reshape(before[i].rotation, (3, 3)) for i in sorted(before)])
+    for i, row in after.items():
+        assert row.hull_flipped == (i == turn)
+        expected = flip_about_up(R[i]) if i == turn else R[i]
+        np.testing.assert_allclose(np.reshape(row.rotation, (3, 3)), expected, atol=1e-12)
+    R[turn] = flip_about_up(R[turn])
+    meshes = instance_meshes(copy)
+    expected = category_from_alignments(meshes.vertices, meshes.features, R, [before[i].merged for i in sorted(before)],
+                                        anchor).numpy()
+    got = read_npz(copy.stage_dir("merge") / "category_mesh.npz", CATEGORY_MESH_NPZ)["features"]
+    np.testing.assert_allclose(got, expected, atol=1e-6)

@@ -1,0 +1,116 @@
+"""Front/back labelling from carved visual hulls (merge.hull_flips): the hulls of car view sets, aligned the way
+the feature alignment folds them (every instance whose input camera is > 90° from the anchor's turned 180° about
+up, with a few degrees of tilt), are turned back exactly; and the pieces: chamfer distance, pairwise costs,
+instances left out."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from meshpose.geometry.pose import pascal_pose_to_rotmat
+from meshpose.geometry.views import paper_view_grid_deg
+from meshpose.model.alignment import flip_about_up
+from meshpose.model.camera import VirtualCamera
+from meshpose.model.hull_flips import chamfer_distance, hull_flip_labels, pair_flip_costs
+from meshpose.model.orbit_calibration import orbit_rotations, view_silhouettes
+from meshpose.model.visual_hull import hull_points
+from meshpose.synth.emulator import EmulatorNoise, emulate_views
+from meshpose.synth.shapes import make_shape
+
+CAMERA = VirtualCamera(image_size=64)
+DELTAS = paper_view_grid_deg(42)
+TURN = flip_about_up(np.eye(3))
+
+
+def _car_hull(seed: int, azimuth_deg: float, elevation_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """(hull points (P, 3) in the instance frame, R_instance_from_object (3, 3)) of a car's exact view set."""
+    pose = np.radians([azimuth_deg, elevation_deg, 0.0])
+    views = emulate_views(make_shape("car", seed), pose, DELTAS, CAMERA.image_size, CAMERA.focal_px,
+                          CAMERA.distance, EmulatorNoise.exact(), np.random.default_rng(seed))
+    R_views = orbit_rotations(DELTAS, elevation_deg, 0.0).numpy()       # instance frame → camera
+    points = hull_points(view_silhouettes(views.images), R_views, CAMERA.image_size, CAMERA.focal_px,
+                         CAMERA.distance)
+    R_instance_from_object = R_views[0].T @ pascal_pose_to_rotmat(*pose)
+    return points, R_instance_from_object
+
+
+@pytest.fixture(scope="module")
+def folded_cars():
+    """Six cars, input cameras all around; alignments into the anchor's (car 0's) frame folded as the feature
+    alignment folds them, each tilted by about 15° (the merge's alignments in the hard world: up to 29°).
+    Returns (points in the anchor frame, which were folded)."""
+    azimuths = [10.0, 60.0, 140.0, 200.0, 250.0, 320.0]
+    hulls = [_car_hull(30 + i, az, el) for i, (az, el) in enumerate(zip(azimuths, [20, 5, 30, 10, 25, 0], strict=True))]
+    R_anchor_from_object = hulls[0][1]
+    tilts = Rotation.from_rotvec(np.radians(15.0) * np.random.default_rng(0).normal(size=(6, 3)) / np.sqrt(3))
+    points, folded = [], []
+    for i, ((P, R_instance_from_object), az) in enumerate(zip(hulls, azimuths, strict=True)):
+        R = R_anchor_from_object @ R_instance_from_object.T
+        far = abs((az - azimuths[0] + 180.0) % 360.0 - 180.0) > 90.0
+        R = tilts[i].as_matrix() @ (TURN @ R if far else R) if i else R
+        points.append(P @ R.T)
+        folded.append(far)
+    return points, np.array(folded)
+
+
+def test_folded_alignments_are_turned_back_exactly(folded_cars):
+    points, folded = folded_cars
+    assert 0 < folded.sum() < len(folded) - 1          # both kinds present, the anchor not folded
+    flips, costs = hull_flip_labels(points, anchor=0)
+    np.testing.assert_array_equal(flips, folded)
+    assert costs.shape == (6, 6, 2) and np.isnan(costs[np.arange(6), np.arange(6)]).all()
+
+
+def test_the_anchor_keeps_its_frame_whichever_index_it_has(folded_cars):
+    points, folded = folded_cars
+    flips, _ = hull_flip_labels(points, anchor=3)     # car 3 is folded: relative to it, the others are turned
+    assert not flips[3]
+    np.testing.assert_array_equal(flips, folded != folded[3])
+
+
+def test_an_empty_hull_is_left_out_and_never_flipped(folded_cars):
+    points, folded = folded_cars
+    points = list(points)
+    points[2] = np.zeros((0, 3))
+    flips, costs = hull_flip_labels(points, anchor=0)
+    assert not flips[2] and np.isnan(costs[2]).all()
+    keep = np.arange(6) != 2
+    np.testing.assert_array_equal(flips[keep], folded[keep])
+    assert not hull_flip_labels(points, anchor=2)[0].any()   # no anchor hull: nothing is decided
+
+
+def test_pair_costs_prefer_the_true_front_back_despite_a_small_tilt_and_shift():
+    # the margin is a quarter of the distance (voxel-limited); larger tilts are left to the joint labelling above
+    points, _ = _car_hull(40, 30.0, 15.0)
+    tilt = Rotation.from_euler("xy", [5.0, -4.0], degrees=True).as_matrix()
+    same = points @ tilt.T + [0.02, -0.03, 0.01]
+    as_is, turned = pair_flip_costs(points, same)
+    assert as_is < 0.9 * turned  # measured 0.028 against 0.035
+    as_is, turned = pair_flip_costs(points, same @ TURN.T)
+    assert turned < 0.9 * as_is
+
+
+def test_chamfer_distance_is_zero_on_itself_and_symmetric():
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=(50, 3)), rng.normal(size=(70, 3))
+    assert chamfer_distance(a, a) == 0.0
+    assert chamfer_distance(a, b) == pytest.approx(chamfer_distance(b, a))
+    assert chamfer_distance(a, a + [0.1, 0.0, 0.0]) == pytest.approx(0.2)
+
+
+def test_the_hull_of_a_ball_contains_the_ball_and_little_more():
+    # silhouettes of a ball of radius r at the centre: disks of radius f·r/√(D²−r²) (the tangent cone)
+    r, S = 0.4, CAMERA.image_size
+    disk = CAMERA.focal_px * r / np.sqrt(CAMERA.distance ** 2 - r ** 2)
+    yy, xx = np.mgrid[:S, :S] + 0.5
+    mask = (xx - S / 2) ** 2 + (yy - S / 2) ** 2 <= disk ** 2
+    R = orbit_rotations(paper_view_grid_deg(12), 20.0, 0.0).numpy()
+    points = hull_points(np.repeat(mask[None], len(R), 0), R, S, CAMERA.focal_px, CAMERA.distance)
+    axis = np.linspace(-0.6, 0.6, 40)
+    grid = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    voxel = axis[1] - axis[0]
+    inside = grid[np.linalg.norm(grid, axis=1) <= r - voxel]
+    kept = {tuple(np.round(p, 6)) for p in points}
+    assert all(tuple(np.round(p, 6)) in kept for p in inside)      # a visual hull contains the object
+    radii = np.linalg.norm(points, axis=1)
+    assert np.median(radii) <= r and radii.max() <= 1.25 * r       # views from one orbit leave the poles loose
