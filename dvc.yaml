@@ -255,7 +255,7 @@ stages:
     - meshpose/model/camera.py
     - meshpose/model/encoder.py
     - meshpose/model/flip_labels.py
-    - meshpose/model/hull_flips.py
+    - meshpose/model/hull_alignment.py
     - meshpose/model/losses.py
     - meshpose/model/merge.py
     - meshpose/model/neural_mesh.py

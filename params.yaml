@@ -126,7 +126,7 @@ merge:
   top_k: 3
   finetune_epochs: 2
   anchor: null
-  hull_flips: false
+  hull_alignment: none
 upper_bound:
   enabled: true
 evaluate:

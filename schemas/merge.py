@@ -24,8 +24,10 @@ class AlignmentRow(BaseModel):
     feature_distance: float = Field(description="mean L2 distance of aligned unit features, in [0, 2]")
     merged: bool = Field(description="feature_distance < tau_merge: the mesh joined the category mesh")
     hypothesis: int = Field(default=0, description="which of the mesh's hypotheses won (0 = best search score)")
-    hull_flipped: bool = Field(default=False, description="merge.hull_flips turned the feature alignment 180° "
+    hull_flipped: bool = Field(default=False, description="merge.hull_alignment turned the feature alignment 180° "
                                                            "about up (rotation is the turned one)")
+    hull_registration_deg: float = Field(default=0.0, description="degrees of rotation merge.hull_alignment="
+                                                                  "'register' added to the alignment")
 
 
 CATEGORY_MESH_NPZ = NpzSpec("category neural mesh", {

@@ -3,9 +3,10 @@
 For each mesh i: R* = R_category_from_i by a rotation search over its vertex features; merged when the aligned
 feature distance is below τ_merge; then the category mesh keeps training on the merged instances' views with
 poses P'_n = P_n·R*ᵀ (the paper's P_n·R*, see meshpose.model.merge.compose_view_rotations), with train's view
-check applied (its flagged views left out or turned, as train did). With ``hull_flips`` the front/back of every
-merged alignment is decided again by the instances' carved visual hulls (meshpose.model.hull_flips) before the
-features are averaged. Writes a category
+check applied (its flagged views left out or turned, as train did). With ``hull_alignment`` the front/back of
+every merged alignment is decided again by the instances' carved visual hulls ('flips'), and optionally each
+alignment is refined by registering its hull onto the anchor's ('register'), before the features are averaged
+again (meshpose.model.hull_alignment). Writes a category
 model folder (``schemas.model``): evaluate scores it, ``pipeline predict`` uses it. Like train, it never reads
 ground truth.
 """
@@ -13,15 +14,16 @@ ground truth.
 from __future__ import annotations
 
 import time
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 import torch
 from pydantic import Field
 
+from meshpose.geometry.pose import geodesic_distance
 from meshpose.inference.model import load_encoder, save_category_model
 from meshpose.model.alignment import flip_about_up
-from meshpose.model.hull_flips import hull_flip_labels
+from meshpose.model.hull_alignment import hull_flip_labels, registered_rotations
 from meshpose.model.merge import MergeSettings, category_from_alignments
 from meshpose.model.orbit_calibration import view_silhouettes
 from meshpose.model.trainer import TrainConfig, finetune_category_mesh
@@ -52,10 +54,11 @@ class Config(StageConfig, MergeSettings):
 
     SECTION: ClassVar[str] = STAGE
     anchor: int | None = Field(None, ge=0, description="anchor mesh index; None = drawn from the seed (paper)")
-    hull_flips: bool = Field(False, description="decide each merged alignment's front/back (as is, or turned 180° "
-                                                "about up) by registering the instances' carved visual hulls "
-                                                "(meshpose.model.hull_flips) instead of trusting the features; "
-                                                "false = the paper")
+    hull_alignment: Literal["none", "flips", "register"] = Field(
+        "none", description="'flips': decide each merged alignment's front/back (as is, or turned 180° about up) "
+                            "by ICP of the instances' carved visual hulls (meshpose.model.hull_alignment) instead "
+                            "of trusting the features; 'register': also refine each alignment by ICP of its hull "
+                            "onto the anchor's; 'none' = the paper")
 
 
 def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> StageManifest:
@@ -74,10 +77,11 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     merged = cfg.merge(meshes.vertices, meshes.features, anchor)
     features = merged.category_features.detach().cpu().float()
     rotations = np.asarray(merged.R_anchor_from_i, np.float64)
-    turned = hull_front_back(ws, meshes, settings, rotations, merged.merged, anchor) if cfg.hull_flips \
-        else np.zeros(num, bool)
-    if turned.any():
-        rotations = np.where(turned[:, None, None], flip_about_up(rotations), rotations)
+    turned, refined_deg = np.zeros(num, bool), np.zeros(num)
+    if cfg.hull_alignment != "none":
+        rotations, turned, refined_deg = hull_aligned(ws, meshes, settings, rotations, merged.merged, anchor,
+                                                      register=cfg.hull_alignment == "register")
+    if turned.any() or refined_deg.any():
         features = category_from_alignments(meshes.vertices, meshes.features, rotations, merged.merged,
                                             anchor).detach().cpu().float()
     chosen = [inst for inst in instances if merged.merged[inst.mesh_index]]
@@ -91,7 +95,8 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
                          feature_distance=float(merged.feature_distances[inst.mesh_index]),
                          merged=bool(merged.merged[inst.mesh_index]),
                          hypothesis=_hypothesis_rank(merged.hypothesis_won[inst.mesh_index]),
-                         hull_flipped=bool(turned[inst.mesh_index]))
+                         hull_flipped=bool(turned[inst.mesh_index]),
+                         hull_registration_deg=float(refined_deg[inst.mesh_index]))
             for inst in instances]
     write_rows(out / "alignments.parquet", rows, AlignmentRow)
     result = StageResult(inputs=[ws.stage_dir("train") / "meshes.npz", meshes.encoder_path],
@@ -103,26 +108,37 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
                         {"alignments": AlignmentRow.SCHEMA_VERSION})
 
 
-def hull_front_back(ws: Workspace, meshes, settings, rotations: np.ndarray, merged: np.ndarray,
-                    anchor: int) -> np.ndarray:
-    """Which merged alignments to turn 180° about up so that the instances' visual hulls agree front/back.
+def hull_aligned(ws: Workspace, meshes, settings, rotations: np.ndarray, merged: np.ndarray, anchor: int,
+                 register: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The merged alignments turned front/back (and with ``register`` refined) so the instances' hulls agree.
 
     Each merged instance's hull is carved from its views' silhouettes at its training poses (train's orbit
     calibration when it ran, else the nominal poses; all views, train's view check aside) with the virtual
     camera of ``settings`` (the encoder's ``ModelSettings``), and moved into the anchor frame by its alignment.
-    rotations: (Y, 3, 3) float64 R_anchor_from_i by mesh index; merged: (Y,) bool. Returns (Y,) bool.
+
+    Args:
+        rotations: (Y, 3, 3) float64 R_anchor_from_i by mesh index; merged: (Y,) bool.
+    Returns:
+        rotations (Y, 3, 3) float64, turned (Y,) bool (180° about up), registration (Y,) float64 degrees of the
+        rotation ICP added (0 without ``register``).
     """
     sets = view_sets(ws)
     calibrated = calibration(ws)
-    points = [np.zeros((0, 3))] * len(rotations)
+    hulls = [np.zeros((0, 3))] * len(rotations)
     for inst in meshes.instances:
         if merged[inst.mesh_index]:
             images, _, view_rotations = stack_views(ws, [sets[inst.object_id]], calibrated)
-            hull = hull_points(view_silhouettes(images), view_rotations, settings.image_size, settings.focal_px,
-                               settings.distance)
-            points[inst.mesh_index] = hull @ rotations[inst.mesh_index].T
-    flips, _ = hull_flip_labels(points, anchor)
-    return flips
+            hulls[inst.mesh_index] = hull_points(view_silhouettes(images), view_rotations, settings.image_size,
+                                                 settings.focal_px, settings.distance)
+    in_anchor_frame = [h @ R.T for h, R in zip(hulls, rotations, strict=True)]
+    turned, _ = hull_flip_labels(in_anchor_frame, anchor)
+    rotations = np.where(turned[:, None, None], flip_about_up(rotations), rotations)
+    degrees = np.zeros(len(rotations))
+    if register:
+        added = registered_rotations([h @ R.T for h, R in zip(hulls, rotations, strict=True)], anchor)
+        rotations = added @ rotations
+        degrees = np.degrees(geodesic_distance(np.eye(3), added))
+    return rotations, turned, degrees
 
 
 def finetune_category(ws: Workspace, base: BaseConfig, train_cfg: TrainConfig, epochs: int, meshes,

@@ -195,8 +195,12 @@ def test_the_orbit_view_grid_reaches_the_view_sets(chain, tmp_path):
         assert far[1] > far[0], far                          # more views of the far side than the paper's grid
 
 
-def test_hull_flips_turn_the_alignments_they_pick_and_average_the_meshes_again(chain, tmp_path, monkeypatch):
+@pytest.mark.parametrize("mode", ["flips", "register"])
+def test_hull_alignment_turns_and_refines_the_alignments_it_picks_and_averages_the_meshes_again(chain, tmp_path,
+                                                                                              monkeypatch, mode):
     import shutil
+
+    from scipy.spatial.transform import Rotation
 
     from meshpose.model.alignment import flip_about_up
     from meshpose.model.merge import category_from_alignments
@@ -220,17 +224,30 @@ def test_hull_flips_turn_the_alignments_they_pick_and_average_the_meshes_again(c
         flips[turn] = True
         return flips, None
 
+    tilt = Rotation.from_euler("x", 10.0, degrees=True).as_matrix()
+
+    def register(points, anchor_index):
+        np.testing.assert_allclose(points[turn], seen["points"][turn] @ flip_about_up(np.eye(3)).T)  # turned first
+        added = np.tile(np.eye(3), (len(points), 1, 1))
+        added[turn] = tilt
+        return added
+
     monkeypatch.setattr(merge, "hull_flip_labels", pick)
-    counts = merge.run(resolve_params("smoke", ["merge.finetune_epochs=0", "merge.hull_flips=true"]), copy).counts
+    monkeypatch.setattr(merge, "registered_rotations", register)
+    params = resolve_params("smoke", ["merge.finetune_epochs=0", f"merge.hull_alignment={mode}"])
+    counts = merge.run(params, copy).counts
     after = {r.mesh_index: r for r in read_rows(copy.stage_dir("merge") / "alignments.parquet", AlignmentRow)}
     assert seen["anchor"] == anchor and counts["hull_flipped"] == 1
     assert all(len(p) > 100 for i, p in enumerate(seen["points"]) if before[i].merged)  # every merged hull carved
     R = np.stack([np.reshape(before[i].rotation, (3, 3)) for i in sorted(before)])
     for i, row in after.items():
         assert row.hull_flipped == (i == turn)
-        expected = flip_about_up(R[i]) if i == turn else R[i]
-        np.testing.assert_allclose(np.reshape(row.rotation, (3, 3)), expected, atol=1e-12)
+        assert row.hull_registration_deg == pytest.approx(10.0 if i == turn and mode == "register" else 0.0)
     R[turn] = flip_about_up(R[turn])
+    if mode == "register":
+        R[turn] = tilt @ R[turn]
+    for i, row in after.items():
+        np.testing.assert_allclose(np.reshape(row.rotation, (3, 3)), R[i], atol=1e-12)
     meshes = instance_meshes(copy)
     expected = category_from_alignments(meshes.vertices, meshes.features, R, [before[i].merged for i in sorted(before)],
                                         anchor).numpy()

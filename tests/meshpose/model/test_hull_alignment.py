@@ -1,4 +1,4 @@
-"""Front/back labelling from carved visual hulls (merge.hull_flips): the hulls of car view sets, aligned the way
+"""Front/back labelling from carved visual hulls (merge.hull_alignment): the hulls of car view sets, aligned the way
 the feature alignment folds them (every instance whose input camera is > 90° from the anchor's turned 180° about
 up, with a few degrees of tilt), are turned back exactly; and the pieces: chamfer distance, pairwise costs,
 instances left out."""
@@ -7,11 +7,16 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from meshpose.geometry.pose import pascal_pose_to_rotmat
+from meshpose.geometry.pose import geodesic_distance, pascal_pose_to_rotmat
 from meshpose.geometry.views import paper_view_grid_deg
 from meshpose.model.alignment import flip_about_up
 from meshpose.model.camera import VirtualCamera
-from meshpose.model.hull_flips import chamfer_distance, hull_flip_labels, pair_flip_costs
+from meshpose.model.hull_alignment import (
+    chamfer_distance,
+    hull_flip_labels,
+    pair_flip_costs,
+    registered_rotations,
+)
 from meshpose.model.orbit_calibration import orbit_rotations, view_silhouettes
 from meshpose.model.visual_hull import hull_points
 from meshpose.synth.emulator import EmulatorNoise, emulate_views
@@ -38,23 +43,24 @@ def _car_hull(seed: int, azimuth_deg: float, elevation_deg: float) -> tuple[np.n
 def folded_cars():
     """Six cars, input cameras all around; alignments into the anchor's (car 0's) frame folded as the feature
     alignment folds them, each tilted by about 15° (the merge's alignments in the hard world: up to 29°).
-    Returns (points in the anchor frame, which were folded)."""
+    Returns (points in the anchor frame, which were folded (6,) bool, each alignment's tilt (6, 3, 3))."""
     azimuths = [10.0, 60.0, 140.0, 200.0, 250.0, 320.0]
     hulls = [_car_hull(30 + i, az, el) for i, (az, el) in enumerate(zip(azimuths, [20, 5, 30, 10, 25, 0], strict=True))]
     R_anchor_from_object = hulls[0][1]
     tilts = Rotation.from_rotvec(np.radians(15.0) * np.random.default_rng(0).normal(size=(6, 3)) / np.sqrt(3))
-    points, folded = [], []
+    points, folded, errors = [], [], []
     for i, ((P, R_instance_from_object), az) in enumerate(zip(hulls, azimuths, strict=True)):
         R = R_anchor_from_object @ R_instance_from_object.T
         far = abs((az - azimuths[0] + 180.0) % 360.0 - 180.0) > 90.0
         R = tilts[i].as_matrix() @ (TURN @ R if far else R) if i else R
         points.append(P @ R.T)
         folded.append(far)
-    return points, np.array(folded)
+        errors.append(tilts[i].as_matrix() if i else np.eye(3))
+    return points, np.array(folded), np.array(errors)
 
 
 def test_folded_alignments_are_turned_back_exactly(folded_cars):
-    points, folded = folded_cars
+    points, folded, _ = folded_cars
     assert 0 < folded.sum() < len(folded) - 1          # both kinds present, the anchor not folded
     flips, costs = hull_flip_labels(points, anchor=0)
     np.testing.assert_array_equal(flips, folded)
@@ -62,14 +68,14 @@ def test_folded_alignments_are_turned_back_exactly(folded_cars):
 
 
 def test_the_anchor_keeps_its_frame_whichever_index_it_has(folded_cars):
-    points, folded = folded_cars
+    points, folded, _ = folded_cars
     flips, _ = hull_flip_labels(points, anchor=3)     # car 3 is folded: relative to it, the others are turned
     assert not flips[3]
     np.testing.assert_array_equal(flips, folded != folded[3])
 
 
 def test_an_empty_hull_is_left_out_and_never_flipped(folded_cars):
-    points, folded = folded_cars
+    points, folded, _ = folded_cars
     points = list(points)
     points[2] = np.zeros((0, 3))
     flips, costs = hull_flip_labels(points, anchor=0)
@@ -77,6 +83,19 @@ def test_an_empty_hull_is_left_out_and_never_flipped(folded_cars):
     keep = np.arange(6) != 2
     np.testing.assert_array_equal(flips[keep], folded[keep])
     assert not hull_flip_labels(points, anchor=2)[0].any()   # no anchor hull: nothing is decided
+
+
+def test_registration_takes_most_of_the_tilt_out_of_the_turned_back_alignments(folded_cars):
+    points, folded, tilts = folded_cars
+    unfolded = [p @ TURN.T if f else p for p, f in zip(points, folded, strict=True)]
+    added = registered_rotations(unfolded, anchor=0)
+    np.testing.assert_array_equal(added[0], np.eye(3))
+    # turning a tilted alignment back leaves the tilt conjugated by the turn: same angle, other axis
+    errors = np.where(folded[:, None, None], TURN @ tilts @ TURN.T, tilts)[1:]
+    before = np.degrees(geodesic_distance(np.eye(3), errors))
+    after = np.degrees(geodesic_distance(np.eye(3), added[1:] @ errors))
+    # measured: 5.7 15.2 12.2 22.9 8.4 degrees → 1.2 6.5 7.9 8.1 7.4 (the cars' shapes differ: a residual stays)
+    assert after.max() < 10.0 < before.max() and np.median(after) < 0.7 * np.median(before)
 
 
 def test_pair_costs_prefer_the_true_front_back_despite_a_small_tilt_and_shift():

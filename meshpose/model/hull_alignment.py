@@ -1,4 +1,5 @@
-"""Front/back labelling of aligned instances from the shapes their views carve (an improvement over the paper).
+"""Aligning instances by the shapes their views carve (an improvement over the paper): front/back labels, then an
+optional rigid registration.
 
 The feature alignment of instance meshes (meshpose.model.merge) is right up to a half turn about up and folds
 the relative azimuth of two instances into ±90°: an instance mesh is learnt best on the side its input camera
@@ -12,8 +13,10 @@ For every pair of instances, their hulls in the anchor frame are registered by I
 alignments as they are, and with the second hull turned 180° about up; the one left closer (symmetric chamfer
 distance) says whether the pair's alignments agree front/back. ICP absorbs the alignments' small tilt and shift
 errors, which would otherwise favour "as is". A joint labelling of all instances (the Z2 synchronisation of
-meshpose.model.flip_labels, anchor fixed) turns the pairwise verdicts into one flip per instance. No ground
-truth is read.
+meshpose.model.flip_labels, anchor fixed) turns the pairwise verdicts into one flip per instance.
+
+The feature alignments are also coarse (tens of degrees off in the hard world): :func:`registered_rotations`
+refines each one by ICP of its hull onto the anchor's. No ground truth is read.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from scipy.spatial import cKDTree
 from meshpose.model.alignment import flip_about_up
 from meshpose.model.flip_labels import solve_flip_labels
 
-__all__ = ["chamfer_distance", "pair_flip_costs", "hull_flip_labels"]
+__all__ = ["chamfer_distance", "pair_flip_costs", "hull_flip_labels", "registered_rotations"]
 
 
 def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
@@ -47,15 +50,23 @@ def pair_flip_costs(points_a: np.ndarray, points_b: np.ndarray, up=(0.0, 0.0, 1.
     Returns:
         (2,) float64 [as is, turned] distances (object units); the smaller one is the better front/back guess.
     """
-    a, b = np.asarray(points_a, np.float64), np.asarray(points_b, np.float64)
+    a = np.asarray(points_a, np.float64)
     costs = np.empty(2)
     for k, start in enumerate((np.eye(3), flip_about_up(np.eye(3), up))):
-        initial = np.eye(4)
-        initial[:3, :3] = start
-        _, moved, _ = trimesh.registration.icp(b, a, initial=initial, max_iterations=max_iterations,
-                                               reflection=False, translation=True, scale=False)
+        _, moved = _icp(a, points_b, start, max_iterations)
         costs[k] = chamfer_distance(a, moved)
     return costs
+
+
+def _icp(reference: np.ndarray, points: np.ndarray, start: np.ndarray, max_iterations: int):
+    """trimesh's rigid ICP of ``points`` onto ``reference`` from rotation ``start`` (3, 3): (4, 4) transform,
+    moved points (P, 3)."""
+    initial = np.eye(4)
+    initial[:3, :3] = start
+    matrix, moved, _ = trimesh.registration.icp(np.asarray(points, np.float64), np.asarray(reference, np.float64),
+                                                initial=initial, max_iterations=max_iterations, reflection=False,
+                                                translation=True, scale=False)
+    return matrix, moved
 
 
 def hull_flip_labels(points: Sequence[np.ndarray], anchor: int, up=(0.0, 0.0, 1.0),
@@ -90,3 +101,22 @@ def hull_flip_labels(points: Sequence[np.ndarray], anchor: int, up=(0.0, 0.0, 1.
     flips = np.zeros(Y, bool)
     flips[order] = labels.astype(bool)
     return flips, costs
+
+
+def registered_rotations(points: Sequence[np.ndarray], anchor: int, max_iterations: int = 30) -> np.ndarray:
+    """The rotation that ICP (rigid, shift allowed) adds to bring each hull onto the anchor's.
+
+    Args:
+        points: Y arrays (P_i, 3) float, hull points in the anchor frame (alignments and flips applied); an empty
+            array (or the anchor) gets the identity.
+    Returns:
+        (Y, 3, 3) float64 D_i: the refined alignment is D_i·R_anchor_from_i (the shift is dropped: every frame is
+        centred on its object).
+    """
+    out = np.tile(np.eye(3), (len(points), 1, 1))
+    if len(points[anchor]) == 0:
+        return out
+    for i, p in enumerate(points):
+        if i != anchor and len(p) > 0:
+            out[i] = _icp(points[anchor], p, np.eye(3), max_iterations)[0][:3, :3]
+    return out
