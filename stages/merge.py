@@ -20,10 +20,8 @@ import numpy as np
 import torch
 from pydantic import Field
 
-from meshpose.geometry.pose import geodesic_distance
 from meshpose.inference.model import load_encoder, save_category_model
-from meshpose.model.alignment import flip_about_up
-from meshpose.model.hull_alignment import hull_flip_labels, registered_rotations
+from meshpose.model.hull_alignment import hull_aligned
 from meshpose.model.merge import MergeSettings, category_from_alignments
 from meshpose.model.orbit_calibration import view_silhouettes
 from meshpose.model.trainer import TrainConfig, finetune_category_mesh
@@ -79,8 +77,8 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     rotations = np.asarray(merged.R_anchor_from_i, np.float64)
     turned, refined_deg = np.zeros(num, bool), np.zeros(num)
     if cfg.hull_alignment != "none":
-        rotations, turned, refined_deg = hull_aligned(ws, meshes, settings, rotations, merged.merged, anchor,
-                                                      register=cfg.hull_alignment == "register")
+        rotations, turned, refined_deg = hull_aligned(instance_hulls(ws, meshes, settings, merged.merged),
+                                                      rotations, anchor, register=cfg.hull_alignment == "register")
     if turned.any() or refined_deg.any():
         features = category_from_alignments(meshes.vertices, meshes.features, rotations, merged.merged,
                                             anchor).detach().cpu().float()
@@ -108,37 +106,20 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
                         {"alignments": AlignmentRow.SCHEMA_VERSION})
 
 
-def hull_aligned(ws: Workspace, meshes, settings, rotations: np.ndarray, merged: np.ndarray, anchor: int,
-                 register: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The merged alignments turned front/back (and with ``register`` refined) so the instances' hulls agree.
-
-    Each merged instance's hull is carved from its views' silhouettes at its training poses (train's orbit
+def instance_hulls(ws: Workspace, meshes, settings, merged: np.ndarray) -> list[np.ndarray]:
+    """Each merged instance's visual hull, carved from its views' silhouettes at its training poses (train's orbit
     calibration when it ran, else the nominal poses; all views, train's view check aside) with the virtual
-    camera of ``settings`` (the encoder's ``ModelSettings``), and moved into the anchor frame by its alignment.
-
-    Args:
-        rotations: (Y, 3, 3) float64 R_anchor_from_i by mesh index; merged: (Y,) bool.
-    Returns:
-        rotations (Y, 3, 3) float64, turned (Y,) bool (180° about up), registration (Y,) float64 degrees of the
-        rotation ICP added (0 without ``register``).
-    """
+    camera of ``settings`` (the encoder's ``ModelSettings``). merged: (Y,) bool. Returns Y arrays (P_i, 3)
+    float64 in the instance frames, empty for the meshes not merged."""
     sets = view_sets(ws)
     calibrated = calibration(ws)
-    hulls = [np.zeros((0, 3))] * len(rotations)
+    hulls = [np.zeros((0, 3))] * len(merged)
     for inst in meshes.instances:
         if merged[inst.mesh_index]:
             images, _, view_rotations = stack_views(ws, [sets[inst.object_id]], calibrated)
             hulls[inst.mesh_index] = hull_points(view_silhouettes(images), view_rotations, settings.image_size,
                                                  settings.focal_px, settings.distance)
-    in_anchor_frame = [h @ R.T for h, R in zip(hulls, rotations, strict=True)]
-    turned, _ = hull_flip_labels(in_anchor_frame, anchor)
-    rotations = np.where(turned[:, None, None], flip_about_up(rotations), rotations)
-    degrees = np.zeros(len(rotations))
-    if register:
-        added = registered_rotations([h @ R.T for h, R in zip(hulls, rotations, strict=True)], anchor)
-        rotations = added @ rotations
-        degrees = np.degrees(geodesic_distance(np.eye(3), added))
-    return rotations, turned, degrees
+    return hulls
 
 
 def finetune_category(ws: Workspace, base: BaseConfig, train_cfg: TrainConfig, epochs: int, meshes,

@@ -27,10 +27,11 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from meshpose.geometry.pose import geodesic_distance
 from meshpose.model.alignment import flip_about_up
 from meshpose.model.flip_labels import solve_flip_labels
 
-__all__ = ["chamfer_distance", "pair_flip_costs", "hull_flip_labels", "registered_rotations"]
+__all__ = ["chamfer_distance", "pair_flip_costs", "hull_flip_labels", "registered_rotations", "hull_aligned"]
 
 
 def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
@@ -120,3 +121,26 @@ def registered_rotations(points: Sequence[np.ndarray], anchor: int, max_iteratio
         if i != anchor and len(p) > 0:
             out[i] = _icp(points[anchor], p, np.eye(3), max_iterations)[0][:3, :3]
     return out
+
+
+def hull_aligned(hulls: Sequence[np.ndarray], rotations: np.ndarray, anchor: int,
+                 register: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Alignments turned front/back (:func:`hull_flip_labels`) and, with ``register``, refined
+    (:func:`registered_rotations`) so that the instances' hulls agree in the anchor frame.
+
+    Args:
+        hulls: Y arrays (P_i, 3) float, each instance's hull in its own frame (empty: left as it is).
+        rotations: (Y, 3, 3) float R_anchor_from_i.
+    Returns:
+        rotations (Y, 3, 3) float64, turned (Y,) bool (180° about up), registration (Y,) float64 degrees of the
+        rotation ICP added (0 without ``register``).
+    """
+    R = np.asarray(rotations, np.float64)
+    turned, _ = hull_flip_labels([h @ r.T for h, r in zip(hulls, R, strict=True)], anchor)
+    R = np.where(turned[:, None, None], flip_about_up(R), R)
+    degrees = np.zeros(len(R))
+    if register:
+        added = registered_rotations([h @ r.T for h, r in zip(hulls, R, strict=True)], anchor)
+        R = added @ R
+        degrees = np.degrees(geodesic_distance(np.eye(3), added))
+    return R, turned, degrees

@@ -202,6 +202,7 @@ def test_hull_alignment_turns_and_refines_the_alignments_it_picks_and_averages_t
 
     from scipy.spatial.transform import Rotation
 
+    from meshpose.model import hull_alignment
     from meshpose.model.alignment import flip_about_up
     from meshpose.model.merge import category_from_alignments
     from pipeline.params import resolve_params
@@ -232,8 +233,8 @@ def test_hull_alignment_turns_and_refines_the_alignments_it_picks_and_averages_t
         added[turn] = tilt
         return added
 
-    monkeypatch.setattr(merge, "hull_flip_labels", pick)
-    monkeypatch.setattr(merge, "registered_rotations", register)
+    monkeypatch.setattr(hull_alignment, "hull_flip_labels", pick)
+    monkeypatch.setattr(hull_alignment, "registered_rotations", register)
     params = resolve_params("smoke", ["merge.finetune_epochs=0", f"merge.hull_alignment={mode}"])
     counts = merge.run(params, copy).counts
     after = {r.mesh_index: r for r in read_rows(copy.stage_dir("merge") / "alignments.parquet", AlignmentRow)}

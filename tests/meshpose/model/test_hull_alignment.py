@@ -13,6 +13,7 @@ from meshpose.model.alignment import flip_about_up
 from meshpose.model.camera import VirtualCamera
 from meshpose.model.hull_alignment import (
     chamfer_distance,
+    hull_aligned,
     hull_flip_labels,
     pair_flip_costs,
     registered_rotations,
@@ -96,6 +97,21 @@ def test_registration_takes_most_of_the_tilt_out_of_the_turned_back_alignments(f
     after = np.degrees(geodesic_distance(np.eye(3), added[1:] @ errors))
     # measured: 5.7 15.2 12.2 22.9 8.4 degrees → 1.2 6.5 7.9 8.1 7.4 (the cars' shapes differ: a residual stays)
     assert after.max() < 10.0 < before.max() and np.median(after) < 0.7 * np.median(before)
+
+
+def test_hull_aligned_turns_then_registers_the_given_alignments(folded_cars):
+    points, folded, _ = folded_cars
+    identity = np.tile(np.eye(3), (6, 1, 1))            # the points are in the anchor frame already
+    R, turned, degrees = hull_aligned(points, identity, anchor=0)
+    np.testing.assert_array_equal(turned, folded)
+    np.testing.assert_allclose(R, np.where(folded[:, None, None], TURN, identity), atol=1e-12)
+    assert not degrees.any()
+    R2, turned2, degrees2 = hull_aligned(points, identity, anchor=0, register=True)
+    np.testing.assert_array_equal(turned2, folded)
+    added = registered_rotations([p @ r.T for p, r in zip(points, R, strict=True)], anchor=0)
+    np.testing.assert_allclose(R2, added @ R, atol=1e-12)
+    np.testing.assert_allclose(degrees2, np.degrees(geodesic_distance(np.eye(3), added)))
+    assert degrees2[0] == 0 and degrees2[1:].max() > 5
 
 
 def test_pair_costs_prefer_the_true_front_back_despite_a_small_tilt_and_shift():
