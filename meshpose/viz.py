@@ -9,7 +9,8 @@ import numpy as np
 
 from meshpose.geometry.pose import project_points
 
-__all__ = ["error_histogram_png", "azimuth_scatter_png", "draw_pose_axes", "draw_mesh_outline", "draw_caption"]
+__all__ = ["error_histogram_png", "azimuth_scatter_png", "hull_profiles_png", "draw_pose_axes", "draw_mesh_outline",
+           "draw_caption"]
 
 CAPTION_HEIGHT_FRACTION = 0.05
 
@@ -60,6 +61,38 @@ def azimuth_scatter_png(true_deg, pred_deg, path: str | Path, title: str = "") -
     ax.set_ylabel("predicted azimuth (deg)")
     ax.set_title(title, fontsize=9)
     fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def hull_profiles_png(rows: dict[str, list[np.ndarray]], length_axis, path: str | Path,
+                      marks: dict[str, list[str]] | None = None, cell: float = 0.03) -> None:
+    """Side silhouettes of aligned instance hulls, one row per alignment, one column per instance.
+
+    rows: {label: Y arrays (P_i, 3) hull points in one common frame (z up, object units)}; length_axis: (2,)
+    horizontal direction (x, y) of the objects' length in that frame; marks: {label: Y captions} drawn above the
+    cells; cell: the silhouettes' pixel size (object units). A car turned front/back shows its cabin at the other
+    end of its silhouette."""
+    plt = _pyplot()
+    u = np.asarray(length_axis, float)[:2] / np.linalg.norm(np.asarray(length_axis, float)[:2])
+    labels = list(rows)
+    cols = max(len(v) for v in rows.values())
+    edges_l, edges_z = np.arange(-0.6, 0.6 + 1e-9, cell), np.arange(-0.45, 0.45 + 1e-9, cell)
+    fig, axes = plt.subplots(len(labels), cols, figsize=(1.1 * cols, 1.0 * len(labels) + 0.3), dpi=100,
+                             squeeze=False)
+    for r, label in enumerate(labels):
+        for c in range(cols):
+            ax = axes[r, c]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            points = rows[label][c] if c < len(rows[label]) else np.zeros((0, 3))
+            occupied, _, _ = np.histogram2d(points[:, 2], points[:, :2] @ u, bins=(edges_z, edges_l))
+            ax.imshow(occupied > 0, origin="lower", cmap="Greys", extent=(-0.6, 0.6, -0.45, 0.45))
+            if marks and label in marks and c < len(marks[label]):
+                ax.set_title(marks[label][c], fontsize=7)
+            if c == 0:
+                ax.set_ylabel(label, fontsize=7)
+    fig.tight_layout(pad=0.2)
     _save(fig, path)
     plt.close(fig)
 
