@@ -124,9 +124,9 @@ merge:
   tau_merge: 0.8
   num_rotations: 8000
   top_k: 3
-  finetune_epochs: 2
+  finetune_epochs: 6
   anchor: null
-  hull_alignment: none
+  hull_alignment: register
 upper_bound:
   enabled: true
 evaluate:

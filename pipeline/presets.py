@@ -5,7 +5,8 @@
 - ``default``: the README run (minutes on a CPU), in the hard world (meshpose.synth.world: painted, augmented
   shapes, rendered photos, the emulator's failure modes).
 - ``clean``: the default sizes in the project's first, easy world: the generator's own colours, no shape
-  augmentation, photos from the emulator's flat renderer, an emulator without tilt, drift or hallucination.
+  augmentation, photos from the emulator's flat renderer, an emulator without tilt, drift or hallucination (and
+  the merge as the default had it until 2026-12-22: 2 fine-tune epochs, no hull alignment).
 - ``paper``: the paper's sizes (84 views, 512 px, ResNet-50, 150 instances); meant for a GPU.
 
 Keys must exist in the section's Config (``pipeline run --preset NAME`` fails at start otherwise, listing the
@@ -43,7 +44,10 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "superres": {"scale": 1},
         # 6 CPU epochs: Adam at 5e-4 (not NeMo's 1e-4) converges in that budget (BENCHMARKS.md: acc30 0.90 → 1.00)
         "train": {"encoder": "resnet_tiny", "epochs": 6, "image_size": 128, "lr": 5e-4},
-        "merge": {"finetune_epochs": 2},
+        # the hulls' front/back and registration make the category frame consistent, and only then does a longer
+        # fine-tune pay (BENCHMARKS.md, "the merge's front/back decided by shape": validation 0.352 → 0.442,
+        # test 0.300 → 0.393, 3 seeds; 6 fine-tune epochs without the hulls gain nothing)
+        "merge": {"finetune_epochs": 6, "hull_alignment": "register"},
     },
     "clean": {
         "prepare": dict(CLEAN_WORLD["prepare"]),
