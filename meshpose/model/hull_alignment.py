@@ -6,8 +6,9 @@ the relative azimuth of two instances into ±90°: an instance mesh is learnt be
 faced, and two meshes agree most when those sides overlap (BENCHMARKS.md, "where the front/back errors come
 from"). The silhouettes of an instance's views, at its training poses, carve its visual hull
 (meshpose.model.visual_hull), and a category's shape is rarely front/back symmetric: a car's cabin sits behind
-its middle and its windscreen slopes more than its rear window; an aeroplane's wings sit ahead of its tail. The
-hull is also blind to paint, where the features' fold comes from.
+its middle and its windscreen slopes more than its rear window; an aeroplane's wings sit ahead of its tail
+(measured for cars only: BENCHMARKS.md, "the merge's front/back decided by shape"). The hull is also blind to
+paint, where the features' fold comes from.
 
 For every pair of instances, their hulls in the anchor frame are registered by ICP (trimesh) twice: from the
 alignments as they are, and with the second hull turned 180° about up; the one left closer (symmetric chamfer
@@ -30,6 +31,7 @@ from scipy.spatial import cKDTree
 from meshpose.geometry.pose import geodesic_distance
 from meshpose.model.alignment import flip_about_up
 from meshpose.model.flip_labels import solve_flip_labels
+from meshpose.progress import progress_bar
 
 __all__ = ["chamfer_distance", "pair_flip_costs", "hull_flip_labels", "registered_rotations", "hull_aligned"]
 
@@ -90,14 +92,16 @@ def hull_flip_labels(points: Sequence[np.ndarray], anchor: int, up=(0.0, 0.0, 1.
     order = [anchor] + [i for i in usable if i != anchor]   # solve_flip_labels fixes node 0
     n = len(order)
     agreement = np.zeros((n, 2, n, 2))
-    for p in range(n):
-        for q in range(p + 1, n):
-            i, j = order[p], order[q]
-            c = pair_flip_costs(points[i], points[j], up, max_iterations)
-            costs[i, j] = costs[j, i] = c
-            for a in (0, 1):
-                for b in (0, 1):
-                    agreement[p, a, q, b] = agreement[q, b, p, a] = -c[a ^ b]
+    with progress_bar("hull front/back pairs", total=n * (n - 1) // 2) as advance:
+        for p in range(n):
+            for q in range(p + 1, n):
+                i, j = order[p], order[q]
+                c = pair_flip_costs(points[i], points[j], up, max_iterations)
+                costs[i, j] = costs[j, i] = c
+                for a in (0, 1):
+                    for b in (0, 1):
+                        agreement[p, a, q, b] = agreement[q, b, p, a] = -c[a ^ b]
+                advance()
     labels = solve_flip_labels(agreement) if n > 1 else np.zeros(1, np.int64)
     flips = np.zeros(Y, bool)
     flips[order] = labels.astype(bool)
