@@ -46,7 +46,7 @@ def main() -> None:
     G, cam = tests.rotations, est.camera
     pictures = [t.load() for t in tests.images]
     metrics = json.loads((args.workspace / "artifacts" / "metrics.json").read_text())
-    aligner_id = next(r["aligner_image"] for r in metrics["results"] if r["protocol"] == "zero_annotation")
+    aligner_id = metrics["zero_annotation"]["aligner_image"]  # metrics.json: one object per protocol
     k = tests.ids.index(aligner_id)
     boxes = [locate_object(image)[0] for image in pictures]
     print(f"{len(G)} test images, aligner {aligner_id}\n")
