@@ -56,7 +56,8 @@ class Config(StageConfig, MergeSettings):
         "none", description="'flips': decide each merged alignment's front/back (as is, or turned 180° about up) "
                             "by ICP of the instances' carved visual hulls (meshpose.model.hull_alignment) instead "
                             "of trusting the features; 'register': also refine each alignment by ICP of its hull "
-                            "onto the anchor's; 'none' = the paper")
+                            "onto the anchor's; 'none' = the paper (and the choice for a category whose shape "
+                            "is front/back symmetric, such as a bus)")
 
 
 def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> StageManifest:

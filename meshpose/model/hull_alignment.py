@@ -5,10 +5,10 @@ The feature alignment of instance meshes (meshpose.model.merge) is right up to a
 the relative azimuth of two instances into ±90°: an instance mesh is learnt best on the side its input camera
 faced, and two meshes agree most when those sides overlap (BENCHMARKS.md, "where the front/back errors come
 from"). The silhouettes of an instance's views, at its training poses, carve its visual hull
-(meshpose.model.visual_hull), and a category's shape is rarely front/back symmetric: a car's cabin sits behind
-its middle and its windscreen slopes more than its rear window; an aeroplane's wings sit ahead of its tail
-(measured for cars only: BENCHMARKS.md, "the merge's front/back decided by shape"). The hull is also blind to
-paint, where the features' fold comes from.
+(meshpose.model.visual_hull), and a car's shape is not front/back symmetric: its cabin sits behind its middle and
+its windscreen slopes more than its rear window. A bus's nearly is, and there the verdicts are at chance
+(BENCHMARKS.md, "the merge's front/back decided by shape": measured on cars, and one bus seed). The hull is also
+blind to paint, where the features' fold comes from.
 
 For every pair of instances, their hulls in the anchor frame are registered by ICP (trimesh) twice: from the
 alignments as they are, and with the second hull turned 180° about up; the one left closer (symmetric chamfer
