@@ -127,6 +127,7 @@ merge:
   finetune_epochs: 6
   anchor: null
   hull_alignment: register
+  hull_min_asymmetry: 0.03
 upper_bound:
   enabled: true
 evaluate:

@@ -5,8 +5,9 @@ the features' alignments and after the hulls' front/back labels and registration
 
 Runs the merge's feature alignment again with the settings merge ran with (its manifest; the anchor it drew),
 carves the hulls as the merge stage does (``stages.merge.instance_hulls``) and applies
-``meshpose.model.hull_alignment.hull_aligned``. Reads no ground truth: the length axis of the pictures is the
-anchor hull's longest horizontal direction. Prints how many alignments the hulls turned.
+``meshpose.model.hull_alignment.hull_aligned``, whether or not merge's asymmetry gate let it (printed). Reads no
+ground truth: the length axis of the pictures is the anchor hull's longest horizontal direction. Prints how many
+alignments the hulls turned.
 """
 
 from __future__ import annotations
@@ -38,8 +39,12 @@ def main() -> None:
     _, settings = load_encoder(meshes.encoder_path)
     merged = cfg.merge(meshes.vertices, meshes.features, anchor)
     R = np.asarray(merged.R_anchor_from_i, np.float64)
-    hulls = instance_hulls(ws, meshes, settings, merged.merged)
+    hulls, asymmetry = instance_hulls(ws, meshes, settings, merged.merged)
     R_hull, turned, degrees = hull_aligned(hulls, R, anchor, register=True)
+    median = float(np.nanmedian(asymmetry))
+    print(f"hulls' front/back asymmetry, median over instances {median:.3f}: merge "
+          f"{'uses' if median >= cfg.hull_min_asymmetry else 'would not use'} the hulls (merge.hull_min_asymmetry "
+          f"{cfg.hull_min_asymmetry}); the picture shows what they would do")
     top = hulls[anchor][:, :2] - hulls[anchor][:, :2].mean(0)
     length_axis = np.linalg.eigh(top.T @ top)[1][:, -1]
     order = [anchor] + [i for i in range(len(hulls)) if i != anchor]

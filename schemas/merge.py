@@ -16,7 +16,7 @@ from schemas.npz import ArraySpec, NpzSpec, read_npz, write_npz
 class AlignmentRow(BaseModel):
     """artifacts/merge/alignments.parquet: R* of each instance mesh into the category frame."""
 
-    SCHEMA_VERSION: ClassVar[int] = 2
+    SCHEMA_VERSION: ClassVar[int] = 3
     object_id: ObjectId
     mesh_index: int
     rotation: Rotation9 = Field(description="R_category_from_instance: X_category = R·X_instance")
@@ -28,6 +28,9 @@ class AlignmentRow(BaseModel):
                                                            "about up (rotation is the turned one)")
     hull_registration_deg: float = Field(default=0.0, description="degrees of rotation merge.hull_alignment="
                                                                   "'register' added to the alignment")
+    hull_asymmetry: float = Field(default=float("nan"), description="how far the instance's carved hull tells "
+                                  "front from back (meshpose.model.hull_alignment.front_back_asymmetry); NaN where "
+                                  "not measured (hull_alignment 'none', or not merged)")
 
 
 CATEGORY_MESH_NPZ = NpzSpec("category neural mesh", {

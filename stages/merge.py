@@ -21,7 +21,7 @@ import torch
 from pydantic import Field
 
 from meshpose.inference.model import load_encoder, save_category_model
-from meshpose.model.hull_alignment import hull_aligned
+from meshpose.model.hull_alignment import front_back_asymmetry, hull_aligned
 from meshpose.model.merge import MergeSettings, category_from_alignments
 from meshpose.model.orbit_calibration import view_silhouettes
 from meshpose.model.trainer import TrainConfig, finetune_category_mesh
@@ -56,8 +56,13 @@ class Config(StageConfig, MergeSettings):
         "none", description="'flips': decide each merged alignment's front/back (as is, or turned 180° about up) "
                             "by ICP of the instances' carved visual hulls (meshpose.model.hull_alignment) instead "
                             "of trusting the features; 'register': also refine each alignment by ICP of its hull "
-                            "onto the anchor's; 'none' = the paper (and the choice for a category whose shape "
-                            "is front/back symmetric, such as a bus)")
+                            "onto the anchor's; 'none' = the paper. Gated by hull_min_asymmetry")
+    hull_min_asymmetry: float = Field(
+        0.03, ge=0.0, description="hull_alignment acts only when the instances' hulls can tell front from back: the "
+                                  "median over merged instances of front_back_asymmetry (each hull carved from its "
+                                  "even and its odd views, how much better they fit as they are than turned 180°) "
+                                  "must reach this; below it (a front/back symmetric shape such as a bus, ~0.01; "
+                                  "cars ~0.07) the features' alignments are kept. 0 = always act")
 
 
 def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> StageManifest:
@@ -76,10 +81,17 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     merged = cfg.merge(meshes.vertices, meshes.features, anchor)
     features = merged.category_features.detach().cpu().float()
     rotations = np.asarray(merged.R_anchor_from_i, np.float64)
-    turned, refined_deg = np.zeros(num, bool), np.zeros(num)
+    turned, refined_deg, asymmetry = np.zeros(num, bool), np.zeros(num), np.full(num, np.nan)
+    median_asymmetry = float("nan")
+    hulls_used = False
     if cfg.hull_alignment != "none":
-        rotations, turned, refined_deg = hull_aligned(instance_hulls(ws, meshes, settings, merged.merged),
-                                                      rotations, anchor, register=cfg.hull_alignment == "register")
+        hulls, asymmetry = instance_hulls(ws, meshes, settings, merged.merged)
+        if np.isfinite(asymmetry).any():
+            median_asymmetry = float(np.nanmedian(asymmetry))
+        hulls_used = median_asymmetry >= cfg.hull_min_asymmetry      # False for NaN: no hull to judge by
+        if hulls_used:
+            rotations, turned, refined_deg = hull_aligned(hulls, rotations, anchor,
+                                                          register=cfg.hull_alignment == "register")
     if turned.any() or refined_deg.any():
         features = category_from_alignments(meshes.vertices, meshes.features, rotations, merged.merged,
                                             anchor).detach().cpu().float()
@@ -95,32 +107,43 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
                          merged=bool(merged.merged[inst.mesh_index]),
                          hypothesis=_hypothesis_rank(merged.hypothesis_won[inst.mesh_index]),
                          hull_flipped=bool(turned[inst.mesh_index]),
-                         hull_registration_deg=float(refined_deg[inst.mesh_index]))
+                         hull_registration_deg=float(refined_deg[inst.mesh_index]),
+                         hull_asymmetry=float(asymmetry[inst.mesh_index]))
             for inst in instances]
     write_rows(out / "alignments.parquet", rows, AlignmentRow)
     result = StageResult(inputs=[ws.stage_dir("train") / "meshes.npz", meshes.encoder_path],
                          outputs=[*outputs, out / "alignments.parquet"])
     result.counts = {"instances": num, "merged": int(np.sum(merged.merged)), "anchor": anchor,
-                     "hull_flipped": int(turned.sum())}
+                     "hull_flipped": int(turned.sum()), "hulls_used": int(hulls_used)}
+    if np.isfinite(median_asymmetry):
+        result.counts["hull_asymmetry_x1000"] = round(1000 * median_asymmetry)
     return finish_stage(ws, STAGE, {"base": base.model_dump(), STAGE: cfg.model_dump(),
                                     "train": params.get("train", {})}, result, started,
                         {"alignments": AlignmentRow.SCHEMA_VERSION})
 
 
-def instance_hulls(ws: Workspace, meshes, settings, merged: np.ndarray) -> list[np.ndarray]:
+def instance_hulls(ws: Workspace, meshes, settings, merged: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
     """Each merged instance's visual hull, carved from its views' silhouettes at its training poses (train's orbit
     calibration when it ran, else the nominal poses; all views, train's view check aside) with the virtual
-    camera of ``settings`` (the encoder's ``ModelSettings``). merged: (Y,) bool. Returns Y arrays (P_i, 3)
-    float64 in the instance frames, empty for the meshes not merged."""
+    camera of ``settings`` (the encoder's ``ModelSettings``), and how far it tells front from back
+    (``hull_alignment.front_back_asymmetry``). merged: (Y,) bool.
+
+    Returns:
+        Y arrays (P_i, 3) float64 in the instance frames (empty for the meshes not merged), and (Y,) float64
+        asymmetries (NaN for those).
+    """
     sets = view_sets(ws)
     calibrated = calibration(ws)
     hulls = [np.zeros((0, 3))] * len(merged)
+    asymmetry = np.full(len(merged), np.nan)
+    camera = (settings.image_size, settings.focal_px, settings.distance)
     for inst in meshes.instances:
         if merged[inst.mesh_index]:
             images, _, view_rotations = stack_views(ws, [sets[inst.object_id]], calibrated)
-            hulls[inst.mesh_index] = hull_points(view_silhouettes(images), view_rotations, settings.image_size,
-                                                 settings.focal_px, settings.distance)
-    return hulls
+            masks = view_silhouettes(images)
+            hulls[inst.mesh_index] = hull_points(masks, view_rotations, *camera)
+            asymmetry[inst.mesh_index] = front_back_asymmetry(masks, view_rotations, *camera)
+    return hulls, asymmetry
 
 
 def finetune_category(ws: Workspace, base: BaseConfig, train_cfg: TrainConfig, epochs: int, meshes,

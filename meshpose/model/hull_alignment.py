@@ -17,7 +17,13 @@ errors, which would otherwise favour "as is". A joint labelling of all instances
 meshpose.model.flip_labels, anchor fixed) turns the pairwise verdicts into one flip per instance.
 
 The feature alignments are also coarse (tens of degrees off in the hard world): :func:`registered_rotations`
-refines each one by ICP of its hull onto the anchor's. No ground truth is read.
+refines each one by ICP of its hull onto the anchor's.
+
+Whether the hulls can tell front from back at all is measured, not assumed: :func:`front_back_asymmetry` carves an
+instance's hull twice, from its even and from its odd views on different voxel grids, and asks how much better the
+two fit as they are than turned 180° about up. A car's margin is ~0.07, a bus's ~0.01 (BENCHMARKS.md, "a gate on the
+hulls' front/back"); the merge stage uses the hulls only where the median margin over instances clears
+``merge.hull_min_asymmetry``. No ground truth is read.
 """
 
 from __future__ import annotations
@@ -31,9 +37,11 @@ from scipy.spatial import cKDTree
 from meshpose.geometry.pose import geodesic_distance
 from meshpose.model.alignment import flip_about_up
 from meshpose.model.flip_labels import solve_flip_labels
+from meshpose.model.visual_hull import hull_points
 from meshpose.progress import progress_bar
 
-__all__ = ["chamfer_distance", "pair_flip_costs", "hull_flip_labels", "registered_rotations", "hull_aligned"]
+__all__ = ["chamfer_distance", "pair_flip_costs", "front_back_margin", "front_back_asymmetry", "hull_flip_labels",
+           "registered_rotations", "hull_aligned"]
 
 
 def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
@@ -59,6 +67,37 @@ def pair_flip_costs(points_a: np.ndarray, points_b: np.ndarray, up=(0.0, 0.0, 1.
         _, moved = _icp(a, points_b, start, max_iterations)
         costs[k] = chamfer_distance(a, moved)
     return costs
+
+
+def front_back_margin(costs: np.ndarray) -> np.ndarray:
+    """(turned − as is) / (turned + as is) of :func:`pair_flip_costs` results, costs (..., 2) → (...): > 0 where
+    "as is" fits better, in (−1, 1), scale-free."""
+    costs = np.asarray(costs, np.float64)
+    return (costs[..., 1] - costs[..., 0]) / (costs[..., 1] + costs[..., 0])
+
+
+def front_back_asymmetry(masks: np.ndarray, rotations, image_size: int, focal_px: float, distance: float) -> float:
+    """How far one view set's carved hull tells its front from its back, against its own carving noise.
+
+    The hull of the even views (40 voxels a side) and the hull of the odd views (37: the voxel centres do not
+    coincide, so "as is" is not favoured by the grid) are two noisy carvings of one shape in one frame; the result
+    is their :func:`front_back_margin`: near 0 for a front/back symmetric shape (or hulls too noisy to show it),
+    larger the more the back differs from the front.
+
+    Args:
+        masks: (M, S', S') bool silhouettes; rotations: (M, 3, 3) frame → camera of the virtual camera
+            (image_size, focal_px, distance), as for ``visual_hull.hull_points``.
+    Returns:
+        the margin, float; NaN when fewer than 6 views or either hull is empty.
+    """
+    rotations = np.asarray(rotations, np.float64)
+    if len(masks) < 6:
+        return float("nan")
+    even = hull_points(masks[0::2], rotations[0::2], image_size, focal_px, distance, grid=40)
+    odd = hull_points(masks[1::2], rotations[1::2], image_size, focal_px, distance, grid=37)
+    if len(even) == 0 or len(odd) == 0:
+        return float("nan")
+    return float(front_back_margin(pair_flip_costs(even, odd)))
 
 
 def _icp(reference: np.ndarray, points: np.ndarray, start: np.ndarray, max_iterations: int):

@@ -235,7 +235,8 @@ def test_hull_alignment_turns_and_refines_the_alignments_it_picks_and_averages_t
 
     monkeypatch.setattr(hull_alignment, "hull_flip_labels", pick)
     monkeypatch.setattr(hull_alignment, "registered_rotations", register)
-    params = resolve_params("smoke", ["merge.finetune_epochs=0", f"merge.hull_alignment={mode}"])
+    params = resolve_params("smoke", ["merge.finetune_epochs=0", f"merge.hull_alignment={mode}",
+                                      "merge.hull_min_asymmetry=0"])      # the gate is tested below
     counts = merge.run(params, copy).counts
     after = {r.mesh_index: r for r in read_rows(copy.stage_dir("merge") / "alignments.parquet", AlignmentRow)}
     assert seen["anchor"] == anchor and counts["hull_flipped"] == 1
@@ -254,3 +255,42 @@ def test_hull_alignment_turns_and_refines_the_alignments_it_picks_and_averages_t
                                         anchor).numpy()
     got = read_npz(copy.stage_dir("merge") / "category_mesh.npz", CATEGORY_MESH_NPZ)["features"]
     np.testing.assert_allclose(got, expected, atol=1e-6)
+
+
+def test_hull_alignment_keeps_the_features_alignments_when_the_hulls_cannot_tell_front_from_back(chain, tmp_path,
+                                                                                                  monkeypatch):
+    import shutil
+
+    from meshpose.model import hull_alignment
+    from pipeline.params import resolve_params
+    from stages import merge
+    from stages.base import Workspace
+
+    ws, _, _ = chain
+    copy = Workspace(tmp_path / "ws")
+    shutil.copytree(ws.root / "artifacts", copy.root / "artifacts")
+    plain = merge.run(resolve_params("smoke", ["merge.finetune_epochs=0"]), copy)
+    before = read_rows(copy.stage_dir("merge") / "alignments.parquet", AlignmentRow)
+    assert "hulls_used" in plain.counts and not plain.counts["hulls_used"]
+    assert all(np.isnan(r.hull_asymmetry) for r in before)      # 'none' measures nothing
+
+    def turn_all(points, anchor_index):
+        return np.array([len(p) > 0 for p in points]) & (np.arange(len(points)) != anchor_index), None
+
+    monkeypatch.setattr(hull_alignment, "hull_flip_labels", turn_all)
+    runs = {}
+    for gate in (0.0, 1.0):                                     # 1.0: above any margin, (turned − as is)/(sum) < 1
+        params = resolve_params("smoke", ["merge.finetune_epochs=0", "merge.hull_alignment=flips",
+                                          f"merge.hull_min_asymmetry={gate}"])
+        counts = merge.run(params, copy).counts
+        runs[gate] = (counts, read_rows(copy.stage_dir("merge") / "alignments.parquet", AlignmentRow))
+    merged = [r.merged for r in before]
+    for gate, (counts, rows) in runs.items():
+        asymmetry = np.array([r.hull_asymmetry for r in rows])
+        assert np.isfinite(asymmetry[merged]).all() and np.isnan(asymmetry[~np.array(merged)]).all()
+        assert counts["hull_asymmetry_x1000"] == round(1000 * float(np.median(asymmetry[merged])))
+        assert counts["hulls_used"] == (gate == 0.0)
+    assert runs[0.0][0]["hull_flipped"] == sum(merged) - 1
+    assert runs[1.0][0]["hull_flipped"] == 0
+    for a, b in zip(before, runs[1.0][1], strict=True):
+        assert a.rotation == b.rotation and not b.hull_flipped

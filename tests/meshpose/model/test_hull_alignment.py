@@ -13,6 +13,7 @@ from meshpose.model.alignment import flip_about_up
 from meshpose.model.camera import VirtualCamera
 from meshpose.model.hull_alignment import (
     chamfer_distance,
+    front_back_asymmetry,
     hull_aligned,
     hull_flip_labels,
     pair_flip_costs,
@@ -123,6 +124,27 @@ def test_pair_costs_prefer_the_true_front_back_despite_a_small_tilt_and_shift():
     assert as_is < 0.9 * turned  # measured 0.028 against 0.035
     as_is, turned = pair_flip_costs(points, same @ TURN.T)
     assert turned < 0.9 * as_is
+
+
+def _asymmetry(category: str, seed: int) -> float:
+    azimuth, elevation = 40.0 * seed, 15.0
+    views = emulate_views(make_shape(category, seed), np.radians([azimuth, elevation, 0.0]), DELTAS, CAMERA.image_size,
+                          CAMERA.focal_px, CAMERA.distance, EmulatorNoise.exact(), np.random.default_rng(seed))
+    return front_back_asymmetry(view_silhouettes(views.images), orbit_rotations(DELTAS, elevation, 0.0).numpy(),
+                                CAMERA.image_size, CAMERA.focal_px, CAMERA.distance)
+
+
+def test_a_bus_hull_cannot_tell_front_from_back_a_car_and_an_aeroplane_can():
+    # a bus is a box (its axles sit a little off-centre); a car's cabin and an aeroplane's nose and fin are not
+    # measured at 42 exact views: car 0.08–0.13, aeroplane 0.19–0.32, bus −0.001–0.017 (seeds 30–33)
+    for seed in (30, 31):
+        bus, car, aeroplane = (_asymmetry(c, seed) for c in ("bus", "car", "aeroplane"))
+        assert abs(bus) < 0.03 < car < aeroplane, (seed, bus, car, aeroplane)
+
+
+def test_the_asymmetry_needs_views_to_split():
+    masks = np.ones((4, 8, 8), bool)
+    assert np.isnan(front_back_asymmetry(masks, np.tile(np.eye(3), (4, 1, 1)), 8, 10.0, 3.0))
 
 
 def test_chamfer_distance_is_zero_on_itself_and_symmetric():
