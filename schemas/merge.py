@@ -28,9 +28,9 @@ class AlignmentRow(BaseModel):
                                                            "about up (rotation is the turned one)")
     hull_registration_deg: float = Field(default=0.0, description="degrees of rotation merge.hull_alignment="
                                                                   "'register' added to the alignment")
-    hull_asymmetry: float = Field(default=float("nan"), description="how far the instance's carved hull tells "
-                                  "front from back (meshpose.model.hull_alignment.front_back_asymmetry); NaN where "
-                                  "not measured (hull_alignment 'none', or not merged)")
+    hull_asymmetry: float | None = Field(default=None, description="how far the instance's carved hull tells "
+                                         "front from back (meshpose.model.hull_alignment.front_back_asymmetry); "
+                                         "None where not measured (hull_alignment 'none', or not merged)")
 
 
 CATEGORY_MESH_NPZ = NpzSpec("category neural mesh", {

@@ -108,7 +108,8 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
                          hypothesis=_hypothesis_rank(merged.hypothesis_won[inst.mesh_index]),
                          hull_flipped=bool(turned[inst.mesh_index]),
                          hull_registration_deg=float(refined_deg[inst.mesh_index]),
-                         hull_asymmetry=float(asymmetry[inst.mesh_index]))
+                         hull_asymmetry=(float(asymmetry[inst.mesh_index])
+                                         if np.isfinite(asymmetry[inst.mesh_index]) else None))
             for inst in instances]
     write_rows(out / "alignments.parquet", rows, AlignmentRow)
     result = StageResult(inputs=[ws.stage_dir("train") / "meshes.npz", meshes.encoder_path],

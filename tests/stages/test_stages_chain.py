@@ -272,7 +272,7 @@ def test_hull_alignment_keeps_the_features_alignments_when_the_hulls_cannot_tell
     plain = merge.run(resolve_params("smoke", ["merge.finetune_epochs=0"]), copy)
     before = read_rows(copy.stage_dir("merge") / "alignments.parquet", AlignmentRow)
     assert "hulls_used" in plain.counts and not plain.counts["hulls_used"]
-    assert all(np.isnan(r.hull_asymmetry) for r in before)      # 'none' measures nothing
+    assert all(r.hull_asymmetry is None for r in before)        # 'none' measures nothing
 
     def turn_all(points, anchor_index):
         return np.array([len(p) > 0 for p in points]) & (np.arange(len(points)) != anchor_index), None
@@ -286,7 +286,7 @@ def test_hull_alignment_keeps_the_features_alignments_when_the_hulls_cannot_tell
         runs[gate] = (counts, read_rows(copy.stage_dir("merge") / "alignments.parquet", AlignmentRow))
     merged = [r.merged for r in before]
     for gate, (counts, rows) in runs.items():
-        asymmetry = np.array([r.hull_asymmetry for r in rows])
+        asymmetry = np.array([np.nan if r.hull_asymmetry is None else r.hull_asymmetry for r in rows])
         assert np.isfinite(asymmetry[merged]).all() and np.isnan(asymmetry[~np.array(merged)]).all()
         assert counts["hull_asymmetry_x1000"] == round(1000 * float(np.median(asymmetry[merged])))
         assert counts["hulls_used"] == (gate == 0.0)
