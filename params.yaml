@@ -124,7 +124,7 @@ merge:
   tau_merge: 0.8
   num_rotations: 8000
   top_k: 3
-  finetune_epochs: 6
+  finetune_epochs: 10
   anchor: null
   hull_alignment: register
   hull_min_asymmetry: 0.03

@@ -45,9 +45,10 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         # 6 CPU epochs: Adam at 5e-4 (not NeMo's 1e-4) converges in that budget (BENCHMARKS.md: acc30 0.90 → 1.00)
         "train": {"encoder": "resnet_tiny", "epochs": 6, "image_size": 128, "lr": 5e-4},
         # the hulls' front/back and registration make the category frame consistent, and only then does a longer
-        # fine-tune pay (BENCHMARKS.md, "the merge's front/back decided by shape": validation 0.352 → 0.442,
-        # test 0.300 → 0.393, 3 seeds; 6 fine-tune epochs without the hulls gain nothing)
-        "merge": {"finetune_epochs": 6, "hull_alignment": "register"},
+        # fine-tune pay (BENCHMARKS.md, "the merge's front/back decided by shape": validation 0.352 → 0.442 at 6
+        # epochs, test 0.300 → 0.393, 3 seeds; 6 fine-tune epochs without the hulls gain nothing); 10 epochs chosen
+        # on validation (0.442 → 0.495), test 0.393 → 0.409 ("a gate on the hulls' front/back")
+        "merge": {"finetune_epochs": 10, "hull_alignment": "register"},
     },
     "clean": {
         "prepare": dict(CLEAN_WORLD["prepare"]),

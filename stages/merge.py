@@ -56,7 +56,8 @@ class Config(StageConfig, MergeSettings):
         "none", description="'flips': decide each merged alignment's front/back (as is, or turned 180° about up) "
                             "by ICP of the instances' carved visual hulls (meshpose.model.hull_alignment) instead "
                             "of trusting the features; 'register': also refine each alignment by ICP of its hull "
-                            "onto the anchor's; 'none' = the paper. Gated by hull_min_asymmetry")
+                            "onto the anchor's; 'none' = the paper, and the choice for aeroplanes, whose instances "
+                            "differ too much for the hulls' verdicts (BENCHMARKS.md). Gated by hull_min_asymmetry")
     hull_min_asymmetry: float = Field(
         0.03, ge=0.0, description="hull_alignment acts only when the instances' hulls can tell front from back: the "
                                   "median over merged instances of front_back_asymmetry (each hull carved from its "

@@ -23,7 +23,9 @@ Whether the hulls can tell front from back at all is measured, not assumed: :fun
 instance's hull twice, from its even and from its odd views on different voxel grids, and asks how much better the
 two fit as they are than turned 180° about up. A car's margin is ~0.07, a bus's ~0.01 (BENCHMARKS.md, "a gate on the
 hulls' front/back"); the merge stage uses the hulls only where the median margin over instances clears
-``merge.hull_min_asymmetry``. No ground truth is read.
+``merge.hull_min_asymmetry``. The statistic does not see how far instances differ from each other: an aeroplane's hull
+is asymmetric (~0.12) but two aeroplanes' hulls agree on their front/back for only ~65 % of pairs, and there the hulls
+hurt (measured on one seed). No ground truth is read.
 """
 
 from __future__ import annotations
