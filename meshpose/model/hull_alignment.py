@@ -24,8 +24,8 @@ instance's hull twice, from its even and from its odd views on different voxel g
 two fit as they are than turned 180° about up. A car's margin is ~0.07, a bus's ~0.01 (BENCHMARKS.md, "a gate on the
 hulls' front/back"); the merge stage uses the hulls only where the median margin over instances clears
 ``merge.hull_min_asymmetry``. The statistic does not see how far instances differ from each other: an aeroplane's hull
-is asymmetric (~0.12) but two aeroplanes' hulls agree on their front/back for only ~65 % of pairs, and there the hulls
-hurt (measured on one seed). No ground truth is read.
+is asymmetric (~0.1) but two aeroplanes' hulls agree on their front/back for only 65–73 % of pairs, and there the hulls
+hurt (three validation seeds). No ground truth is read.
 """
 
 from __future__ import annotations
