@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from meshpose.inference.model import load_encoder
-from meshpose.model.hull_alignment import hull_aligned
+from meshpose.model.hull_alignment import hull_aligned, hulls_tell_front_from_back
 from meshpose.viz import hull_profiles_png
 from stages.base import Workspace
 from stages.catalog.configs import stage_config
@@ -41,10 +41,10 @@ def main() -> None:
     R = np.asarray(merged.R_anchor_from_i, np.float64)
     hulls, asymmetry = instance_hulls(ws, meshes, settings, merged.merged)
     R_hull, turned, degrees = hull_aligned(hulls, R, anchor, register=True)
-    median = float(np.nanmedian(asymmetry))
-    print(f"hulls' front/back asymmetry, median over instances {median:.3f}: merge "
-          f"{'uses' if median >= cfg.hull_min_asymmetry else 'would not use'} the hulls (merge.hull_min_asymmetry "
-          f"{cfg.hull_min_asymmetry}); the picture shows what they would do")
+    used = hulls_tell_front_from_back(asymmetry, cfg.hull_min_asymmetry)
+    print(f"hulls' front/back asymmetry, median over instances {np.nanmedian(asymmetry):.3f}: merge "
+          f"{'uses' if used else 'would not use'} the hulls (merge.hull_min_asymmetry {cfg.hull_min_asymmetry}); "
+          "the picture shows what they would do")
     top = hulls[anchor][:, :2] - hulls[anchor][:, :2].mean(0)
     length_axis = np.linalg.eigh(top.T @ top)[1][:, -1]
     order = [anchor] + [i for i in range(len(hulls)) if i != anchor]

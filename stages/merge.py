@@ -21,7 +21,7 @@ import torch
 from pydantic import Field
 
 from meshpose.inference.model import load_encoder, save_category_model
-from meshpose.model.hull_alignment import front_back_asymmetry, hull_aligned
+from meshpose.model.hull_alignment import front_back_asymmetry, hull_aligned, hulls_tell_front_from_back
 from meshpose.model.merge import MergeSettings, category_from_alignments
 from meshpose.model.orbit_calibration import view_silhouettes
 from meshpose.model.trainer import TrainConfig, finetune_category_mesh
@@ -89,7 +89,7 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
         hulls, asymmetry = instance_hulls(ws, meshes, settings, merged.merged)
         if np.isfinite(asymmetry).any():
             median_asymmetry = float(np.nanmedian(asymmetry))
-        hulls_used = median_asymmetry >= cfg.hull_min_asymmetry      # False for NaN: no hull to judge by
+        hulls_used = hulls_tell_front_from_back(asymmetry, cfg.hull_min_asymmetry)
         if hulls_used:
             rotations, turned, refined_deg = hull_aligned(hulls, rotations, anchor,
                                                           register=cfg.hull_alignment == "register")

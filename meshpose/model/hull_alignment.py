@@ -42,8 +42,8 @@ from meshpose.model.flip_labels import solve_flip_labels
 from meshpose.model.visual_hull import hull_points
 from meshpose.progress import progress_bar
 
-__all__ = ["chamfer_distance", "pair_flip_costs", "front_back_margin", "front_back_asymmetry", "hull_flip_labels",
-           "registered_rotations", "hull_aligned"]
+__all__ = ["chamfer_distance", "pair_flip_costs", "front_back_margin", "front_back_asymmetry",
+           "hulls_tell_front_from_back", "hull_flip_labels", "registered_rotations", "hull_aligned"]
 
 
 def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
@@ -100,6 +100,16 @@ def front_back_asymmetry(masks: np.ndarray, rotations, image_size: int, focal_px
     if len(even) == 0 or len(odd) == 0:
         return float("nan")
     return float(front_back_margin(pair_flip_costs(even, odd)))
+
+
+def hulls_tell_front_from_back(asymmetry: np.ndarray, min_asymmetry: float) -> bool:
+    """Whether the hulls are to decide front/back: the median of the finite :func:`front_back_asymmetry` values
+    (Y,) reaches ``min_asymmetry``; 0 (or less) always says yes, and no finite value says no otherwise."""
+    if min_asymmetry <= 0.0:
+        return True
+    finite = np.asarray(asymmetry, np.float64)
+    finite = finite[np.isfinite(finite)]
+    return bool(len(finite)) and float(np.median(finite)) >= min_asymmetry
 
 
 def _icp(reference: np.ndarray, points: np.ndarray, start: np.ndarray, max_iterations: int):

@@ -16,6 +16,7 @@ from meshpose.model.hull_alignment import (
     front_back_asymmetry,
     hull_aligned,
     hull_flip_labels,
+    hulls_tell_front_from_back,
     pair_flip_costs,
     registered_rotations,
 )
@@ -140,6 +141,14 @@ def test_a_bus_hull_cannot_tell_front_from_back_a_car_and_an_aeroplane_can():
     for seed in (30, 31):
         bus, car, aeroplane = (_asymmetry(c, seed) for c in ("bus", "car", "aeroplane"))
         assert abs(bus) < 0.03 < car < aeroplane, (seed, bus, car, aeroplane)
+
+
+def test_the_gate_takes_the_median_of_the_measured_hulls_and_zero_always_opens_it():
+    nan = float("nan")
+    assert hulls_tell_front_from_back(np.array([0.07, 0.01, 0.08, nan]), 0.03)      # median of the three measured
+    assert not hulls_tell_front_from_back(np.array([0.07, 0.01, 0.02, nan]), 0.03)
+    assert not hulls_tell_front_from_back(np.array([nan, nan]), 0.03)               # nothing to judge by
+    assert hulls_tell_front_from_back(np.array([-0.02, -0.01]), 0.0)                # 0: always act
 
 
 def test_the_asymmetry_needs_views_to_split():
