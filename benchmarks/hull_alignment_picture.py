@@ -41,8 +41,8 @@ def main() -> None:
     R = np.asarray(merged.R_anchor_from_i, np.float64)
     hulls, asymmetry = instance_hulls(ws, meshes, settings, merged.merged)
     R_hull, turned, degrees = hull_aligned(hulls, R, anchor, register=True)
-    used = hulls_tell_front_from_back(asymmetry, cfg.hull_min_asymmetry)
-    print(f"hulls' front/back asymmetry, median over instances {np.nanmedian(asymmetry):.3f}: merge "
+    used, median = hulls_tell_front_from_back(asymmetry, cfg.hull_min_asymmetry)
+    print(f"hulls' front/back asymmetry, median over instances {median:.3f}: merge "
           f"{'uses' if used else 'would not use'} the hulls (merge.hull_min_asymmetry {cfg.hull_min_asymmetry}); "
           "the picture shows what they would do")
     top = hulls[anchor][:, :2] - hulls[anchor][:, :2].mean(0)

@@ -83,13 +83,10 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     features = merged.category_features.detach().cpu().float()
     rotations = np.asarray(merged.R_anchor_from_i, np.float64)
     turned, refined_deg, asymmetry = np.zeros(num, bool), np.zeros(num), np.full(num, np.nan)
-    median_asymmetry = float("nan")
-    hulls_used = False
+    hulls_used, median_asymmetry = False, float("nan")
     if cfg.hull_alignment != "none":
         hulls, asymmetry = instance_hulls(ws, meshes, settings, merged.merged)
-        if np.isfinite(asymmetry).any():
-            median_asymmetry = float(np.nanmedian(asymmetry))
-        hulls_used = hulls_tell_front_from_back(asymmetry, cfg.hull_min_asymmetry)
+        hulls_used, median_asymmetry = hulls_tell_front_from_back(asymmetry, cfg.hull_min_asymmetry)
         if hulls_used:
             rotations, turned, refined_deg = hull_aligned(hulls, rotations, anchor,
                                                           register=cfg.hull_alignment == "register")

@@ -102,14 +102,19 @@ def front_back_asymmetry(masks: np.ndarray, rotations, image_size: int, focal_px
     return float(front_back_margin(pair_flip_costs(even, odd)))
 
 
-def hulls_tell_front_from_back(asymmetry: np.ndarray, min_asymmetry: float) -> bool:
-    """Whether the hulls are to decide front/back: the median of the finite :func:`front_back_asymmetry` values
-    (Y,) reaches ``min_asymmetry``; 0 (or less) always says yes, and no finite value says no otherwise."""
-    if min_asymmetry <= 0.0:
-        return True
+def hulls_tell_front_from_back(asymmetry: np.ndarray, min_asymmetry: float) -> tuple[bool, float]:
+    """Whether the hulls are to decide front/back, and the median it was decided on.
+
+    Args:
+        asymmetry: (Y,) :func:`front_back_asymmetry` values, NaN where not measured.
+        min_asymmetry: the median of the finite values must reach it; 0 (or less) always says yes.
+    Returns:
+        (decision, median of the finite values; NaN and "no" unless the threshold is 0, when none is finite).
+    """
     finite = np.asarray(asymmetry, np.float64)
     finite = finite[np.isfinite(finite)]
-    return bool(len(finite)) and float(np.median(finite)) >= min_asymmetry
+    median = float(np.median(finite)) if len(finite) else float("nan")
+    return min_asymmetry <= 0.0 or median >= min_asymmetry, median
 
 
 def _icp(reference: np.ndarray, points: np.ndarray, start: np.ndarray, max_iterations: int):

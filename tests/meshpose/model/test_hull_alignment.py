@@ -145,10 +145,12 @@ def test_a_bus_hull_cannot_tell_front_from_back_a_car_and_an_aeroplane_can():
 
 def test_the_gate_takes_the_median_of_the_measured_hulls_and_zero_always_opens_it():
     nan = float("nan")
-    assert hulls_tell_front_from_back(np.array([0.07, 0.01, 0.08, nan]), 0.03)      # median of the three measured
-    assert not hulls_tell_front_from_back(np.array([0.07, 0.01, 0.02, nan]), 0.03)
-    assert not hulls_tell_front_from_back(np.array([nan, nan]), 0.03)               # nothing to judge by
-    assert hulls_tell_front_from_back(np.array([-0.02, -0.01]), 0.0)                # 0: always act
+    assert hulls_tell_front_from_back(np.array([0.07, 0.01, 0.08, nan]), 0.03)[0]   # median of the three measured
+    assert not hulls_tell_front_from_back(np.array([0.07, 0.01, 0.02, nan]), 0.03)[0]
+    assert not hulls_tell_front_from_back(np.array([nan, nan]), 0.03)[0]            # nothing to judge by
+    assert hulls_tell_front_from_back(np.array([-0.02, -0.01]), 0.0)[0]             # 0: always act
+    assert hulls_tell_front_from_back(np.array([0.07, 0.01, 0.08, nan]), 0.03)[1] == pytest.approx(0.07)
+    assert np.isnan(hulls_tell_front_from_back(np.array([nan, nan]), 0.03)[1])
 
 
 def test_the_asymmetry_needs_views_to_split():
