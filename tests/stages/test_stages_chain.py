@@ -195,11 +195,27 @@ def test_the_orbit_view_grid_reaches_the_view_sets(chain, tmp_path):
         assert far[1] > far[0], far                          # more views of the far side than the paper's grid
 
 
-@pytest.mark.parametrize("mode", ["flips", "register"])
-def test_hull_alignment_turns_and_refines_the_alignments_it_picks_and_averages_the_meshes_again(chain, tmp_path,
-                                                                                              monkeypatch, mode):
+@pytest.fixture
+def plain_merge(chain, tmp_path):
+    """A copy of the chain's workspace with merge run again plainly (no hulls, no fine-tune): (the copy, merge's
+    counts, its alignment rows by mesh index, in the file's order)."""
     import shutil
 
+    from pipeline.params import resolve_params
+    from stages import merge
+    from stages.base import Workspace
+
+    ws, _, _ = chain
+    copy = Workspace(tmp_path / "ws")
+    shutil.copytree(ws.root / "artifacts", copy.root / "artifacts")
+    plain = merge.run(resolve_params("smoke", ["merge.finetune_epochs=0"]), copy)
+    rows = {r.mesh_index: r for r in read_rows(copy.stage_dir("merge") / "alignments.parquet", AlignmentRow)}
+    return copy, plain.counts, rows
+
+
+@pytest.mark.parametrize("mode", ["flips", "register"])
+def test_hull_alignment_turns_and_refines_the_alignments_it_picks_and_averages_the_meshes_again(plain_merge,
+                                                                                              monkeypatch, mode):
     from scipy.spatial.transform import Rotation
 
     from meshpose.model import hull_alignment
@@ -207,15 +223,10 @@ def test_hull_alignment_turns_and_refines_the_alignments_it_picks_and_averages_t
     from meshpose.model.merge import category_from_alignments
     from pipeline.params import resolve_params
     from stages import merge
-    from stages.base import Workspace
     from stages.catalog.models import instance_meshes
 
-    ws, _, _ = chain
-    copy = Workspace(tmp_path / "ws")
-    shutil.copytree(ws.root / "artifacts", copy.root / "artifacts")
-    plain = merge.run(resolve_params("smoke", ["merge.finetune_epochs=0"]), copy)
-    before = {r.mesh_index: r for r in read_rows(copy.stage_dir("merge") / "alignments.parquet", AlignmentRow)}
-    anchor = plain.counts["anchor"]
+    copy, plain_counts, before = plain_merge
+    anchor = plain_counts["anchor"]
     turn = next(i for i, r in before.items() if r.merged and i != anchor)
     seen = {}
 
@@ -257,21 +268,15 @@ def test_hull_alignment_turns_and_refines_the_alignments_it_picks_and_averages_t
     np.testing.assert_allclose(got, expected, atol=1e-6)
 
 
-def test_hull_alignment_keeps_the_features_alignments_when_the_hulls_cannot_tell_front_from_back(chain, tmp_path,
+def test_hull_alignment_keeps_the_features_alignments_when_the_hulls_cannot_tell_front_from_back(plain_merge,
                                                                                                   monkeypatch):
-    import shutil
-
     from meshpose.model import hull_alignment
     from pipeline.params import resolve_params
     from stages import merge
-    from stages.base import Workspace
 
-    ws, _, _ = chain
-    copy = Workspace(tmp_path / "ws")
-    shutil.copytree(ws.root / "artifacts", copy.root / "artifacts")
-    plain = merge.run(resolve_params("smoke", ["merge.finetune_epochs=0"]), copy)
-    before = read_rows(copy.stage_dir("merge") / "alignments.parquet", AlignmentRow)
-    assert "hulls_used" in plain.counts and not plain.counts["hulls_used"]
+    copy, plain_counts, rows_by_mesh = plain_merge
+    before = list(rows_by_mesh.values())
+    assert "hulls_used" in plain_counts and not plain_counts["hulls_used"]
     assert all(r.hull_asymmetry is None for r in before)        # 'none' measures nothing
 
     def turn_all(points, anchor_index):
