@@ -74,7 +74,8 @@ def hull_profiles_png(rows: dict[str, list[np.ndarray]], length_axis, path: str 
     cells; cell: the silhouettes' pixel size (object units). A car turned front/back shows its cabin at the other
     end of its silhouette."""
     plt = _pyplot()
-    u = np.asarray(length_axis, float)[:2] / np.linalg.norm(np.asarray(length_axis, float)[:2])
+    u = np.asarray(length_axis, float)[:2]
+    u = u / np.linalg.norm(u)
     labels = list(rows)
     cols = max(len(v) for v in rows.values())
     edges_l, edges_z = np.arange(-0.6, 0.6 + 1e-9, cell), np.arange(-0.45, 0.45 + 1e-9, cell)
