@@ -331,9 +331,11 @@ stages:
     - meshpose/model/encoder.py
     - meshpose/model/losses.py
     - meshpose/model/neural_mesh.py
+    - meshpose/model/orbit_calibration.py
     - meshpose/model/resnet.py
     - meshpose/model/trainer.py
     - meshpose/model/view_check.py
+    - meshpose/model/visual_hull.py
     - meshpose/parallel.py
     - meshpose/progress.py
     - meshpose/render/__init__.py
@@ -356,6 +358,7 @@ stages:
     - schemas/parquet.py
     - schemas/prepare.py
     - schemas/segment.py
+    - schemas/train.py
     - stages/__init__.py
     - stages/base.py
     - stages/catalog/__init__.py
@@ -404,6 +407,7 @@ stages:
     - meshpose/inference/refine.py
     - meshpose/inference/scoring.py
     - meshpose/inference/search.py
+    - meshpose/inference/silhouette.py
     - meshpose/metrics.py
     - meshpose/model/__init__.py
     - meshpose/model/augment.py

@@ -26,7 +26,8 @@ def estimator(
     source: Annotated[Path, typer.Option("--from", help="a trained model folder (artifacts/merge, "
                                                         "artifacts/upper_bound, …) or a workspace root")],
     target: Annotated[Path, typer.Option("--to", help="folder to write: encoder.onnx, category_mesh.npz, "
-                                                      "pose_grid.npz, estimator.json")],
+                                                      "pose_grid.npz, estimator.json (and category_hull.npz "
+                                                      "when the model has hulls)")],
     opset: Annotated[int, typer.Option(help="ONNX opset of encoder.onnx (the dynamo exporter writes 18 or "
                                             "later)")] = 18,
 ) -> None:

@@ -50,6 +50,35 @@ def write_category_mesh(path: str | Path, vertices, faces, features, clutter=Non
                      "features": np.asarray(features, np.float32), "clutter": clutter}, CATEGORY_MESH_NPZ)
 
 
+CATEGORY_HULL_NPZ = NpzSpec("category hull", {
+    "points": ArraySpec("float32", ("P", 3), "visual-hull voxel centres of the category's instances, category "
+                                             "frame, object units"),
+    "instance": ArraySpec("int32", ("P",), "which instance's hull each point belongs to, 0 … H−1"),
+})
+
+
+def write_category_hull(path: str | Path, hulls: list[np.ndarray]) -> None:
+    """Write the instances' hulls (H arrays (P_i, 3), category frame; empty ones dropped) as one
+    ``CATEGORY_HULL_NPZ`` atomically."""
+    kept = [np.asarray(h, np.float32).reshape(-1, 3) for h in hulls if len(h)]
+    points = np.concatenate(kept) if kept else np.zeros((0, 3), np.float32)
+    instance = np.concatenate([np.full(len(h), i, np.int32) for i, h in enumerate(kept)]) if kept \
+        else np.zeros(0, np.int32)
+    write_npz(path, {"points": points, "instance": instance}, CATEGORY_HULL_NPZ)
+
+
+def read_category_hull(path: str | Path, missing_ok: bool = False) -> list[np.ndarray] | None:
+    """The H hulls (P_i, 3) float32 of a ``CATEGORY_HULL_NPZ`` file, in instance order (None when the file does
+    not exist and ``missing_ok``: a model folder without hulls)."""
+    if missing_ok and not Path(path).is_file():
+        return None
+    hull = read_npz(path, CATEGORY_HULL_NPZ)
+    points, instance = hull["points"], hull["instance"]
+    if len(instance) and (instance.min() < 0 or np.any(np.diff(instance) < 0)):
+        raise ArtifactError(f"{path}: 'instance' must be non-negative and sorted")
+    return [points[instance == i] for i in np.unique(instance)]
+
+
 def read_category_mesh(path: str | Path, d: int) -> dict[str, np.ndarray]:
     """Read a category mesh whose features must have dimension ``d`` (its encoder's); ArtifactError naming the
     file otherwise."""

@@ -1,5 +1,7 @@
 """A trained category model's folder: ``encoder.pt`` (weights + :class:`ModelSettings`) and
-``category_mesh.npz`` (schemas.merge.CATEGORY_MESH_NPZ). merge, upper_bound and few_shot write this layout;
+``category_mesh.npz`` (schemas.merge.CATEGORY_MESH_NPZ), and optionally ``category_hull.npz``
+(schemas.merge.CATEGORY_HULL_NPZ: the instances' carved hulls in the model's frame, which the search's silhouette
+term compares with the test image's mask). merge, upper_bound and few_shot write this layout;
 evaluate, ``pipeline predict`` and the benchmarks read it through ``meshpose.inference.model``."""
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 ENCODER_FILE = "encoder.pt"
 MESH_FILE = "category_mesh.npz"
+HULL_FILE = "category_hull.npz"  # optional: the instances' carved hulls, for the search's silhouette term
 
 
 def is_model_folder(folder: str | Path) -> bool:

@@ -63,11 +63,12 @@ class Config(StageConfig, SearchSettings):
 
 
 def estimate_test_set(estimator: PoseEstimator, tests: TestSet, crop: str):
-    """Top-k hypotheses per test image (model frame, best first) and the (N, S, S, 3) crops they came from."""
+    """Top-k hypotheses per test image (model frame, best first) and the (N, S, S, 3) crops they came from;
+    segment's masks feed the search's silhouette term."""
     if crop == "known":
         crops = tests.known_crops(estimator.camera)
-        return estimator.estimate_crops(crops), crops
-    from meshpose.backends.crop import warp_to_canvas
+        return estimator.estimate_crops(crops, masks=tests.known_masks(estimator.camera)), crops
+    from meshpose.backends.crop import CropTransform, warp_to_canvas
 
     S = estimator.camera.image_size
     hyps, crops = [], []
@@ -77,7 +78,8 @@ def estimate_test_set(estimator: PoseEstimator, tests: TestSet, crop: str):
             crops.append(np.full((S, S, 3), 255, np.uint8))
             continue
         image = t.load()
-        pred = estimator.estimate(image, box=tuple(t.segment.box), top_k=estimator.search.top_k)
+        pred = estimator.estimate(image, box=tuple(t.segment.box), top_k=estimator.search.top_k,
+                                  object_mask=t.segment_mask(CropTransform(1.0, 0.0, 0.0), image.shape[:2]))
         hyps.append(pred.hypotheses)
         crops.append(warp_to_canvas(image, pred.crop.transform, S))
     return hyps, np.stack(crops)

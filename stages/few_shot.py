@@ -28,8 +28,9 @@ from meshpose.inference.model import save_category_model
 from meshpose.inference.predictor import PoseEstimator, SearchSettings
 from meshpose.metrics import score_protocol, stack_hypotheses
 from meshpose.model.merge import MergeSettings
-from meshpose.model.orbit_calibration import annotated_view_set, calibrate_view_sets
+from meshpose.model.orbit_calibration import annotated_view_set, calibrate_view_sets, view_silhouettes
 from meshpose.model.trainer import TrainConfig, finetune_category_mesh, make_camera, train_with_progress
+from meshpose.model.visual_hull import hulls_by_group
 from schemas.manifest import StageManifest
 from stages.base import (
     BaseConfig,
@@ -88,6 +89,7 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
                                                    (g.azimuth_deg, g.elevation_deg, g.theta_deg), camera, cfg.rescale)
         a_images.append(views)
         a_rot.append(R)
+    a_groups = np.concatenate([np.full(len(v), i) for i, v in enumerate(a_images)])
     a_images, a_rot = np.concatenate(a_images), np.concatenate(a_rot)
     unannotated = [sets[oid] for oid in sets if oid not in set(annotated)] if cfg.unannotated else []
     calibrated = None
@@ -127,12 +129,15 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
         features = features[0]
     settings = trained.model_settings(config, base.category, "object")
     clutter = trained.clutter_bank.features.detach().cpu().numpy() if trained.clutter_bank is not None else None
+    # the annotated view sets' hulls at their annotated poses, for the search's silhouette term
+    hulls = hulls_by_group(view_silhouettes(a_images), a_rot, a_groups, camera.image_size, camera.focal_px,
+                           camera.distance)
     outputs = save_category_model(out, encoder.eval(), settings, trained.vertices, trained.faces, features.numpy(),
-                                  clutter)
+                                  clutter, hulls)
     t0 = time.time()
     tests = test_set(ws, base.category, (params.get("evaluate") or {}).get("max_images"))
     estimator = PoseEstimator.load(out, SearchSettings.from_section(params.get("evaluate")))
-    hyps = estimator.estimate_crops(tests.known_crops(estimator.camera))
+    hyps = estimator.estimate_crops(tests.known_crops(estimator.camera), masks=tests.known_masks(estimator.camera))
     metrics, rows, _ = score_protocol(tests.ids, stack_hypotheses(hyps), tests.rotations, f"few_shot_{cfg.k}",
                                       tests.category)
     outputs += write_protocol_outcome(out, metrics, rows, info)

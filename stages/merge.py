@@ -84,8 +84,10 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     rotations = np.asarray(merged.R_anchor_from_i, np.float64)
     turned, refined_deg, asymmetry = np.zeros(num, bool), np.zeros(num), np.full(num, np.nan)
     hulls_used, median_asymmetry = False, float("nan")
+    # the hulls are carved whatever hull_alignment says: the model keeps them for the search's silhouette term
+    hulls, asymmetry = instance_hulls(ws, meshes, settings, merged.merged,
+                                      measure_asymmetry=cfg.hull_alignment != "none")
     if cfg.hull_alignment != "none":
-        hulls, asymmetry = instance_hulls(ws, meshes, settings, merged.merged)
         hulls_used, median_asymmetry = hulls_tell_front_from_back(asymmetry, cfg.hull_min_asymmetry)
         if hulls_used:
             rotations, turned, refined_deg = hull_aligned(hulls, rotations, anchor,
@@ -96,8 +98,9 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     chosen = [inst for inst in instances if merged.merged[inst.mesh_index]]
     features, encoder = finetune_category(ws, base, train_cfg, cfg.finetune_epochs, meshes, chosen, rotations,
                                           features, encoder)
+    category_hulls = [hulls[i] @ rotations[i].T for i in np.flatnonzero(merged.merged)]
     outputs = save_category_model(out, encoder, settings.model_copy(update={"frame": "learned"}), meshes.vertices,
-                                  meshes.faces, features.numpy(), meshes.clutter)
+                                  meshes.faces, features.numpy(), meshes.clutter, category_hulls)
     rows = [AlignmentRow(object_id=inst.object_id, mesh_index=inst.mesh_index,
                          rotation=rotations[inst.mesh_index].ravel().tolist(),
                          score=float(merged.scores[inst.mesh_index]),
@@ -121,15 +124,16 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
                         {"alignments": AlignmentRow.SCHEMA_VERSION})
 
 
-def instance_hulls(ws: Workspace, meshes, settings, merged: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+def instance_hulls(ws: Workspace, meshes, settings, merged: np.ndarray, measure_asymmetry: bool = True
+                   ) -> tuple[list[np.ndarray], np.ndarray]:
     """Each merged instance's visual hull, carved from its views' silhouettes at its training poses (train's orbit
     calibration when it ran, else the nominal poses; all views, train's view check aside) with the virtual
     camera of ``settings`` (the encoder's ``ModelSettings``), and how far it tells front from back
-    (``hull_alignment.front_back_asymmetry``). merged: (Y,) bool.
+    (``hull_alignment.front_back_asymmetry``, when ``measure_asymmetry``). merged: (Y,) bool.
 
     Returns:
         Y arrays (P_i, 3) float64 in the instance frames (empty for the meshes not merged), and (Y,) float64
-        asymmetries (NaN for those).
+        asymmetries (NaN for those, and all NaN without ``measure_asymmetry``).
     """
     sets = view_sets(ws)
     calibrated = calibration(ws)
@@ -141,7 +145,8 @@ def instance_hulls(ws: Workspace, meshes, settings, merged: np.ndarray) -> tuple
             images, _, view_rotations = stack_views(ws, [sets[inst.object_id]], calibrated)
             masks = view_silhouettes(images)
             hulls[inst.mesh_index] = hull_points(masks, view_rotations, *camera)
-            asymmetry[inst.mesh_index] = front_back_asymmetry(masks, view_rotations, *camera)
+            if measure_asymmetry:
+                asymmetry[inst.mesh_index] = front_back_asymmetry(masks, view_rotations, *camera)
     return hulls, asymmetry
 
 

@@ -4,8 +4,9 @@ zero-annotation result is reported beside.
 Synthetic sources only (it reads the hidden shapes and poses): the emulator with no noise re-renders every
 training instance segment kept on generate's view grid and at generate's view size, the views go through
 superres's own configured upscaler (read from superres's manifest), and one neural mesh is trained in the object
-frame with the true rotations. Writes a category-model folder like merge's (``schemas.model``, frame 'object'),
-which evaluate scores. On a real-data source there is no hidden shape: the stage writes no model and says so.
+frame with the true rotations. Writes a category-model folder like merge's (``schemas.model``, frame 'object',
+its hulls carved from the exact views at their true poses), which evaluate scores. On a real-data source there
+is no hidden shape: the stage writes no model and says so.
 """
 
 from __future__ import annotations
@@ -19,9 +20,11 @@ from pydantic import Field
 from meshpose.backends.superres import UpscalerSettings, upscaler_from_settings
 from meshpose.geometry.pose import pascal_pose_to_rotmat
 from meshpose.inference.model import save_category_model
+from meshpose.model.orbit_calibration import view_silhouettes
 from meshpose.model.trainer import TrainConfig, train_with_progress
+from meshpose.model.visual_hull import hulls_by_group
 from schemas.manifest import StageManifest
-from schemas.model import ENCODER_FILE, MESH_FILE
+from schemas.model import ENCODER_FILE, HULL_FILE, MESH_FILE
 from stages.base import (
     BaseConfig,
     StageConfig,
@@ -46,11 +49,12 @@ class Config(StageConfig):
                                             "shapes and gets none)")
 
 
-def exact_views(ws: Workspace, category: str, input_photo: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def exact_views(ws: Workspace, category: str, input_photo: bool = False
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact emulated views of every training instance segment kept, on generate's grid and at its view size,
     upscaled like superres did; with ``input_photo`` each instance's segmented photo too, at its true pose (as
-    train.input_photo gives the zero-annotation model). Returns images (N, S, S, 3) uint8 and rotations (N, 3, 3)
-    float32, object frame → camera."""
+    train.input_photo gives the zero-annotation model). Returns images (N, S, S, 3) uint8, rotations (N, 3, 3)
+    float32, object frame → camera, and (N,) int64 the instance each image is a view of (−1 for the photos)."""
     from meshpose.synth import EmulatorNoise, emulate_views
 
     sets = view_sets(ws, "generate")
@@ -59,18 +63,20 @@ def exact_views(ws: Workspace, category: str, input_photo: bool = False) -> tupl
     truth = HiddenTruth(ws)
     rows = training_segments(ws)
     photos = input_photos(ws, [row.image_id for row in rows]) if input_photo else {}
-    images, rotations = [], []
-    for row in rows:
+    images, rotations, instance = [], [], []
+    for index, row in enumerate(rows):
         vs = sets[row.image_id]
         inst = truth.instance(row, size, category)
         views = emulate_views(inst.shape, inst.pose, vs.deltas_deg, size, inst.focal_px, inst.distance,
                               EmulatorNoise.exact(), np.random.default_rng(0))
         images.append(upscale(views.images))
         rotations.append(pascal_pose_to_rotmat(*views.true_poses.T))
+        instance.append(np.full(len(views.images), index, np.int64))
         if input_photo:
             images.append(resized_photo(photos[row.image_id], images[-1].shape[1])[None])
             rotations.append(pascal_pose_to_rotmat(*np.asarray(inst.pose, np.float64)[:, None]))
-    return np.concatenate(images), np.concatenate(rotations).astype(np.float32)
+            instance.append(np.full(1, -1, np.int64))
+    return np.concatenate(images), np.concatenate(rotations).astype(np.float32), np.concatenate(instance)
 
 
 def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> StageManifest:
@@ -82,12 +88,13 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     out.mkdir(parents=True, exist_ok=True)
     config = {"base": base.model_dump(), STAGE: cfg.model_dump(), "train": params.get("train", {})}
     result = StageResult()
-    for stale in (out / ENCODER_FILE, out / MESH_FILE):  # a disabled or real-data run leaves no old model behind
+    # a disabled or real-data run leaves no old model behind
+    for stale in (out / ENCODER_FILE, out / MESH_FILE, out / HULL_FILE):
         stale.unlink(missing_ok=True)
     if not cfg.enabled or not has_hidden_shapes(ws):
         result.counts = {"trained": 0}
         return finish_stage(ws, STAGE, config, result, started)
-    images, rotations = exact_views(ws, base.category, train_cfg.input_photo)
+    images, rotations, instance = exact_views(ws, base.category, train_cfg.input_photo)
     require_usable(STAGE, len(images), "exact views")
     train_config = train_cfg.for_run(base.seed, base.device)
     trained = train_with_progress(images, np.zeros(len(images), np.int64), rotations, train_config,
@@ -95,6 +102,8 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     settings = trained.model_settings(train_config, base.category, "object")
     clutter = trained.clutter_bank.features.detach().cpu().numpy() if trained.clutter_bank is not None else None
     result.outputs = save_category_model(out, trained.encoder, settings, trained.vertices, trained.faces,
-                                         trained.features[0].detach().cpu().numpy(), clutter)
+                                         trained.features[0].detach().cpu().numpy(), clutter,
+                                         hulls_by_group(view_silhouettes(images), rotations, instance,
+                                                        settings.image_size, settings.focal_px, settings.distance))
     result.counts = {"trained": 1, "views": int(len(images)), "epochs": train_config.epochs}
     return finish_stage(ws, STAGE, config, result, started)

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["CropTransform", "crop_on_white", "centred_crop", "mask_bbox", "warp_to_canvas"]
+__all__ = ["CropTransform", "crop_on_white", "centred_crop", "mask_bbox", "warp_to_canvas", "warp_mask",
+           "centred_transform"]
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,15 @@ class CropTransform:
         """Map crop (..., 2) [u, v] pixel coordinates → original coordinates (float64)."""
         uv = np.asarray(uv, dtype=np.float64)
         return (uv - np.array([self.offset_u, self.offset_v])) / self.scale
+
+    def then(self, other: CropTransform) -> CropTransform:
+        """This transform followed by ``other`` (e.g. crop A → original → crop B is ``A⁻¹`` then B)."""
+        return CropTransform(self.scale * other.scale, other.scale * self.offset_u + other.offset_u,
+                             other.scale * self.offset_v + other.offset_v)
+
+    def inverse(self) -> CropTransform:
+        """Crop → original."""
+        return CropTransform(1.0 / self.scale, -self.offset_u / self.scale, -self.offset_v / self.scale)
 
     def cv2_matrix(self) -> np.ndarray:
         """(2, 3) float64 affine for ``cv2.warpAffine`` (OpenCV indexes pixel centres at integers)."""
@@ -84,9 +94,15 @@ def centred_crop(image: np.ndarray, centre_uv, scale: float, size: int,
     (pixels, u column, v row) is the crop's centre and one original pixel spans ``scale`` crop pixels; white
     outside the photo. Returns (crop, the original → crop :class:`CropTransform`). Every crop of the pipeline
     (segment's, evaluate's known-camera test crops, ``pipeline predict``'s box crops) is made here."""
-    cu, cv = (float(c) for c in centre_uv)
-    transform = CropTransform(float(scale), size / 2.0 - scale * cu, size / 2.0 - scale * cv)
+    transform = centred_transform(centre_uv, scale, size)
     return warp_to_canvas(image, transform, size, blur_below=blur_below), transform
+
+
+def centred_transform(centre_uv, scale: float, size: int) -> CropTransform:
+    """The original → crop transform of :func:`centred_crop`: ``centre_uv`` to the centre of a ``size`` crop, one
+    original pixel spanning ``scale`` crop pixels."""
+    cu, cv = (float(c) for c in centre_uv)
+    return CropTransform(float(scale), size / 2.0 - scale * cu, size / 2.0 - scale * cv)
 
 
 def warp_to_canvas(image: np.ndarray, transform: CropTransform, size: int, blur_below: float = 1.0) -> np.ndarray:
@@ -112,3 +128,12 @@ def warp_to_canvas(image: np.ndarray, transform: CropTransform, size: int, blur_
         matrix[:, 2] += matrix[:, :2] @ np.array([c0, r0], dtype=np.float64)  # the region's origin moved
     return cv2.warpAffine(src, matrix, (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                           borderValue=(255, 255, 255))
+
+
+def warp_mask(mask: np.ndarray, transform: CropTransform, size: int | tuple[int, int]) -> np.ndarray:
+    """(H, W) bool ``mask`` mapped by ``transform`` onto a (size, size) — or (rows, cols) = ``size`` — bool canvas
+    (nearest neighbour; False outside the source): the object's mask in a crop made with the same transform."""
+    rows, cols = (size, size) if isinstance(size, int) else size
+    warped = cv2.warpAffine(np.asarray(mask, np.uint8), transform.cv2_matrix(), (int(cols), int(rows)),
+                            flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return warped > 0

@@ -16,8 +16,8 @@ import torch
 
 from meshpose.checkpoints import read_checkpoint, write_checkpoint
 from meshpose.model.camera import VirtualCamera
-from schemas.merge import read_category_mesh, write_category_mesh
-from schemas.model import ENCODER_FILE, MESH_FILE, ModelSettings, is_model_folder
+from schemas.merge import read_category_hull, read_category_mesh, write_category_hull, write_category_mesh
+from schemas.model import ENCODER_FILE, HULL_FILE, MESH_FILE, ModelSettings, is_model_folder
 from schemas.parquet import ArtifactError
 
 __all__ = ["CategoryModel", "save_encoder", "load_encoder", "save_category_model", "load_category_model",
@@ -40,6 +40,8 @@ class CategoryModel:
         vertices: (K, 3) float32 icosphere, the model's frame; faces: (F, 3) int64.
         features: (K, d) float32 unit vertex features; clutter: (C, d) float32 background features (C may be 0).
         folder: where it was read from (None when built in memory).
+        hulls: the instances' carved hulls, H arrays (P_i, 3) float32 in the model's frame (object units), which
+            the search's silhouette term projects; None when the folder has no ``category_hull.npz``.
     """
 
     encoder: torch.nn.Module
@@ -49,6 +51,7 @@ class CategoryModel:
     features: np.ndarray
     clutter: np.ndarray
     folder: Path | None = None
+    hulls: list[np.ndarray] | None = None
 
     @property
     def camera(self) -> VirtualCamera:
@@ -92,12 +95,18 @@ def load_encoder(path: Path, device: str | torch.device = "cpu") -> tuple[torch.
 
 
 def save_category_model(folder: Path, encoder: torch.nn.Module, settings: ModelSettings, vertices, faces, features,
-                        clutter) -> list[Path]:
-    """Write a model folder (``encoder.pt``, ``category_mesh.npz``); returns the two paths."""
+                        clutter, hulls: list[np.ndarray] | None = None) -> list[Path]:
+    """Write a model folder (``encoder.pt``, ``category_mesh.npz``, and ``category_hull.npz`` when ``hulls``, H
+    arrays (P_i, 3) in the model's frame, are given; an old hull file is removed otherwise); returns the paths
+    written."""
     folder = Path(folder)
     save_encoder(folder / ENCODER_FILE, encoder, settings)
     write_category_mesh(folder / MESH_FILE, vertices, faces, features, clutter)
-    return [folder / ENCODER_FILE, folder / MESH_FILE]
+    if hulls is None or not any(len(h) for h in hulls):
+        (folder / HULL_FILE).unlink(missing_ok=True)
+        return [folder / ENCODER_FILE, folder / MESH_FILE]
+    write_category_hull(folder / HULL_FILE, hulls)
+    return [folder / ENCODER_FILE, folder / MESH_FILE, folder / HULL_FILE]
 
 
 def load_category_model(folder: Path, device: str | torch.device = "cpu") -> CategoryModel:
@@ -106,4 +115,4 @@ def load_category_model(folder: Path, device: str | torch.device = "cpu") -> Cat
     encoder, settings = load_encoder(folder / ENCODER_FILE, device)
     mesh = read_category_mesh(folder / MESH_FILE, settings.d)
     return CategoryModel(encoder, settings, mesh["vertices"], mesh["faces"], mesh["features"], mesh["clutter"],
-                         folder)
+                         folder, read_category_hull(folder / HULL_FILE, missing_ok=True))

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from meshpose.backends.crop import warp_mask
 from meshpose.geometry.pose import rotmat_to_pascal_pose
 from meshpose.inference.exported import (
     ExportedModel,
@@ -50,6 +51,7 @@ from meshpose.inference.locate import (
     locate_object,
 )
 from meshpose.inference.search import PoseHypothesis
+from meshpose.inference.silhouette import rescored_by_silhouette
 from schemas.io import ArtifactError
 from schemas.model import is_model_folder
 
@@ -105,6 +107,11 @@ class SearchSettings(BaseModel):
                                "kept in training) subtracted from each vertex's similarity; 0 = off")
     reference_steps: int = Field(300, ge=0, description="reference mode: Adam steps after the best of NeMo's 144 "
                                                         "initial poses (NeMo: 300)")
+    silhouette_weight: float = Field(
+        0.0, ge=0, description="weight of the silhouette term added to each top-k hypothesis's score: the mean IoU "
+                               "of the model's carved hulls, posed by it, with the object's mask "
+                               "(meshpose.inference.silhouette; a model without category_hull.npz, or an image "
+                               "without a mask, is searched without it); 0 = off, the paper's score")
 
     @field_validator("elevation_deg")
     @classmethod
@@ -298,8 +305,12 @@ class PoseEstimator:
         """
         return self.estimate(image, box, top_k, alignment).hypotheses
 
-    def estimate(self, image, box: Box | None = None, top_k: int = 3, alignment=None) -> Prediction:
+    def estimate(self, image, box: Box | None = None, top_k: int = 3, alignment=None,
+                 object_mask: np.ndarray | None = None) -> Prediction:
         """As :meth:`predict`, also returning the crop (for :meth:`overlay`) and the RGB image used.
+
+        The silhouette term uses the segmentation's mask when the object is located here, else ``object_mask``
+        ((H, W) bool in the image's pixels after any downscale) when given; with a box and no mask it is off.
 
         A path's image may have been downscaled on reading (sides over 4096 px): ``box`` is given in the file's
         pixels and scaled accordingly; the returned crop and image are in the downscaled pixels."""
@@ -309,8 +320,14 @@ class PoseEstimator:
         if box is not None and downscale != 1.0:
             box = tuple(float(b) * downscale for b in box)
         box_px, located_by, mask = locate_object(rgb, box)
+        if mask is None and object_mask is not None:
+            mask = np.asarray(object_mask, bool)
+            if mask.shape != rgb.shape[:2]:
+                raise ValueError(f"object_mask is {mask.shape}, the image {rgb.shape[:2]}")
         candidates = [crop_object(rgb, box_px, self.camera, fit) for fit in self.crop_fits]
-        per_fit = self.estimate_crops(np.stack([crop for crop, _ in candidates]), top_k)
+        crop_masks = None if mask is None else \
+            np.stack([warp_mask(mask, transform, self.camera.image_size) for _, transform in candidates])
+        per_fit = self.estimate_crops(np.stack([crop for crop, _ in candidates]), top_k, crop_masks)
         best = max(range(len(per_fit)), key=lambda i: per_fit[i][0].score if per_fit[i] else -np.inf)
         info = CropInfo(box_px, located_by, candidates[best][1], self.camera, rgb.shape[:2], mask,
                         fit=self.crop_fits[best])
@@ -340,20 +357,27 @@ class PoseEstimator:
         A = check_rotation(alignment_from_one(best.rotation, R_true))
         return Alignment(A, pred, aligned(best, A))
 
-    def estimate_crops(self, crops: np.ndarray, top_k: int | None = None) -> list[list[PoseHypothesis]]:
+    def estimate_crops(self, crops: np.ndarray, top_k: int | None = None, masks=None) -> list[list[PoseHypothesis]]:
         """Hypotheses (the model's frame, best first) for (N, S, S, 3) uint8 crops already in the virtual camera;
-        ``top_k`` defaults to the search settings'."""
+        ``top_k`` defaults to the search settings'. masks: optional N (S, S) bool object masks in the crops (None
+        entries allowed) for the silhouette term."""
         top_k = self.search.top_k if top_k is None else int(top_k)
         crops = np.asarray(crops)
         S = self.camera.image_size
         if crops.ndim != 4 or crops.shape[1:] != (S, S, 3):
             raise ValueError(f"crops must be (N, {S}, {S}, 3) uint8, got {crops.shape}")
-        return self.estimate_maps(self.model.feature_maps(crops), top_k)
+        return self.estimate_maps(self.model.feature_maps(crops), top_k, masks)
 
-    def estimate_maps(self, maps, top_k: int | None = None) -> list[list[PoseHypothesis]]:
-        """Hypotheses (best first) for (N, d, h, w) feature maps the encoder already computed (torch or numpy)."""
+    def estimate_maps(self, maps, top_k: int | None = None, masks=None) -> list[list[PoseHypothesis]]:
+        """Hypotheses (best first) for (N, d, h, w) feature maps the encoder already computed (torch or numpy);
+        masks: as :meth:`estimate_crops`."""
         top_k = self.search.top_k if top_k is None else int(top_k)
-        return [sorted(self._search(fmap, top_k), key=lambda h: -h.score) for fmap in maps]
+        masks = [None] * len(maps) if masks is None else list(masks)
+        if len(masks) != len(maps):
+            raise ValueError(f"{len(masks)} masks for {len(maps)} images")
+        return [rescored_by_silhouette(sorted(self._search(fmap, top_k), key=lambda h: -h.score), self.model.hulls,
+                                       mask, self.camera, self.search.silhouette_weight)
+                for fmap, mask in zip(maps, masks, strict=True)]
 
     @property
     def search_clutter(self) -> np.ndarray | None:

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 from meshpose.geometry.torch_pose import project_centred_t
 
-__all__ = ["VisualHull", "hull_extent", "hull_points", "known_pose_scale"]
+__all__ = ["VisualHull", "hull_extent", "hull_points", "hulls_by_group", "known_pose_scale"]
 
 
 class VisualHull:
@@ -101,6 +101,17 @@ def hull_points(masks: np.ndarray, rotations, image_size: int, focal_px: float, 
     hull = VisualHull(masks, image_size, focal_px, distance, grid=grid, extent=extent)
     kept, _ = hull.hull(torch.as_tensor(np.asarray(rotations, np.float64)), 1.0, keep_fraction)
     return hull.voxels[kept].numpy()
+
+
+def hulls_by_group(masks: np.ndarray, rotations, groups: np.ndarray, image_size: int, focal_px: float,
+                   distance: float) -> list[np.ndarray]:
+    """:func:`hull_points` of each view set in a stack: masks (M, S', S') bool, rotations (M, 3, 3), groups (M,)
+    int (the view set of each mask; negative = left out). Returns one (P_g, 3) float64 array per group present,
+    in ascending group order."""
+    groups = np.asarray(groups)
+    rotations = np.asarray(rotations)
+    return [hull_points(masks[groups == g], rotations[groups == g], image_size, focal_px, distance)
+            for g in np.unique(groups[groups >= 0])]
 
 
 def known_pose_scale(masks: np.ndarray, rotations, image_size: int, focal_px: float, distance: float,

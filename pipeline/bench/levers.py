@@ -37,12 +37,21 @@ class Row:
     sets: tuple[str, ...]
 
 
-PAPER = ("train.orbit_calibration=false", "merge.strategy=faithful")
+# each row switches one lever on over the row before; the last row is the default preset
+_NO_SILHOUETTE = ("evaluate.silhouette_weight=0",)
+_NO_HULLS = ("merge.hull_alignment=none", "merge.finetune_epochs=2", *_NO_SILHOUETTE)
+_FAITHFUL_MERGE = ("merge.strategy=faithful", *_NO_HULLS)
+PAPER = ("train.orbit_calibration=false", *_FAITHFUL_MERGE)
 ROWS: tuple[Row, ...] = (
-    Row("paper", "the paper: P_y = I (nominal LookAt poses), faithful single-anchor merge", PAPER),
+    Row("paper", "the paper: P_y = I (nominal LookAt poses), faithful single-anchor merge, 2 fine-tune epochs, "
+                 "the features' score alone", PAPER),
     Row("+ orbit calibration", "each view set's input camera estimated from its silhouettes; true orbit",
-        ("merge.strategy=faithful",)),
-    Row("+ robust merge", "flip-aware consensus merge against the growing category mesh (the default)", ()),
+        _FAITHFUL_MERGE),
+    Row("+ robust merge", "flip-aware consensus merge against the growing category mesh", _NO_HULLS),
+    Row("+ hull alignment", "the merge's front/back and alignments refined by the instances' carved hulls, 10 "
+                            "fine-tune epochs", _NO_SILHOUETTE),
+    Row("+ silhouette term", "the top-k hypotheses rescored by the hulls' silhouette against the mask (the "
+                             "default)", ()),
 )
 WORLDS = ("hard", "clean", "cad")
 

@@ -7,9 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
+from schemas.npz import read_npz
 from schemas.parquet import ArtifactError, read_rows
 from schemas.prepare import GtPoseRow, HiddenInstanceRow
-from schemas.segment import SegmentRow
+from schemas.segment import CROP_NPZ, SegmentRow
 from stages.base import Workspace
 from stages.catalog.images import images, segments
 
@@ -47,6 +48,7 @@ class TestImage:
     azimuth_deg: float
     known: KnownCamera
     segment: SegmentRow | None  # None when segment did not see it
+    segment_crop: Path | None = None  # segment's crop NPZ (image and mask), resolved; None when rejected
 
     def load(self) -> np.ndarray:
         """(H, W, 3) uint8 RGB, as segment read it."""
@@ -57,6 +59,19 @@ class TestImage:
     @property
     def segmented(self) -> bool:
         return self.segment is not None and self.segment.status == "ok"
+
+    def segment_mask(self, transform, size: int | tuple[int, int]) -> np.ndarray | None:
+        """segment's object mask in a crop made by ``transform`` (a ``CropTransform``, original → crop) of side
+        ``size`` (or (rows, cols); the identity transform and the photo's shape give it in original pixels), (size,
+        size) bool; None when segment kept no mask for the image."""
+        from meshpose.backends.crop import CropTransform, warp_mask
+
+        if not self.segmented or self.segment_crop is None or self.segment.crop_scale is None:
+            return None
+        mask = read_npz(self.segment_crop, CROP_NPZ)["mask"]
+        to_original = CropTransform(self.segment.crop_scale, self.segment.crop_offset_u or 0.0,
+                                    self.segment.crop_offset_v or 0.0).inverse()
+        return warp_mask(mask, to_original.then(transform), size)
 
 
 @dataclass(frozen=True)
@@ -91,6 +106,15 @@ class TestSet:
         return np.stack([centred_crop(t.load(), t.known.centre, t.known.crop_scale(camera), S)[0]
                          for t in self.images]) if self.images else np.zeros((0, S, S, 3), np.uint8)
 
+    def known_masks(self, camera) -> list[np.ndarray | None]:
+        """segment's mask of each image in its :meth:`known_crops` frame, (S, S) bool, or None where segment
+        rejected the image."""
+        from meshpose.backends.crop import centred_transform
+
+        S = camera.image_size
+        return [t.segment_mask(centred_transform(t.known.centre, t.known.crop_scale(camera), S), S)
+                for t in self.images]
+
 
 def test_set(ws: Workspace, category: str, max_images: int | None = None) -> TestSet:
     """The test split with its ground truth, the annotation's camera (synthetic: the hidden photo camera; real
@@ -116,6 +140,8 @@ def test_set(ws: Workspace, category: str, max_images: int | None = None) -> Tes
         else:
             raise ArtifactError(f"{ws.stage_dir('prepare') / 'images.parquet'}: test image {row.image_id} has "
                                 "neither a photo camera nor a box")
+        seg = segs.get(row.image_id)
+        crop = ws.resolve(seg.crop_path) if seg is not None and seg.crop_path is not None else None
         out.append(TestImage(row.image_id, ws.resolve(row.path), np.reshape(g.rotation, (3, 3)).astype(np.float64),
-                             g.azimuth_deg, known, segs.get(row.image_id)))
+                             g.azimuth_deg, known, seg, crop))
     return TestSet(category, tuple(out))

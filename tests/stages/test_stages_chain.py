@@ -299,3 +299,45 @@ def test_hull_alignment_keeps_the_features_alignments_when_the_hulls_cannot_tell
     assert runs[1.0][0]["hull_flipped"] == 0
     for a, b in zip(before, runs[1.0][1], strict=True):
         assert a.rotation == b.rotation and not b.hull_flipped
+
+
+def test_merge_keeps_each_merged_instances_hull_in_the_category_frame(chain):
+    """category_hull.npz holds one hull per merged instance, each the instance's own carving (voxel centres of
+    hull_points' grid) turned by its alignment into the category frame."""
+    from schemas.merge import read_category_hull
+
+    ws, _, _ = chain
+    rows = sorted(read_rows(ws.stage_dir("merge") / "alignments.parquet", AlignmentRow), key=lambda r: r.mesh_index)
+    hulls = read_category_hull(ws.stage_dir("merge") / "category_hull.npz")
+    merged = [r for r in rows if r.merged]
+    assert len(hulls) == len(merged) and all(len(h) > 50 for h in hulls)
+    step = 1.2 / 39  # hull_points' default grid: 40 voxels over [−0.6, 0.6]
+    for row, hull in zip(merged, hulls, strict=True):
+        instance_frame = hull.astype(np.float64) @ np.reshape(row.rotation, (3, 3))  # X_instance = Rᵀ·X_category
+        on_grid = (instance_frame + 0.6) / step
+        np.testing.assert_allclose(on_grid, np.round(on_grid), atol=1e-3)
+
+
+def test_the_upper_bounds_hulls_posed_at_the_true_poses_cover_the_test_masks(chain):
+    """The upper bound's hulls (carved from exact views at true poses, object frame), posed at each test image's
+    true rotation, cover segment's mask in the known crop better than posed turned 180° about up or tilted 40°
+    (ties projection, crops and masks together; a flipped axis or a wrong crop transform fails it)."""
+    from meshpose.geometry.pose import rot_x
+    from meshpose.inference.model import load_category_model
+    from meshpose.inference.silhouette import silhouette_agreement
+    from meshpose.model.alignment import flip_about_up
+    from stages.catalog.test_split import test_set
+
+    ws, params, _ = chain
+    model = load_category_model(ws.stage_dir("upper_bound"))
+    assert model.hulls is not None and len(model.hulls) == params["prepare"]["num_train"]
+    tests = test_set(ws, params["base"]["category"])
+    masks = tests.known_masks(model.camera)
+    right, turned, tilted = [], [], []
+    for R, mask in zip(tests.rotations, masks, strict=True):
+        assert mask is not None and mask.any()
+        poses = np.stack([R, R @ flip_about_up(np.eye(3)), rot_x(np.radians(40.0)) @ R])
+        a = silhouette_agreement(model.hulls, poses, mask, model.camera)
+        right.append(a[0]), turned.append(a[1]), tilted.append(a[2])
+    assert np.mean(right) > 0.7
+    assert np.mean(right) > np.mean(turned) + 0.02 and np.mean(right) > np.mean(tilted) + 0.1

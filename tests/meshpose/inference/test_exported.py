@@ -15,7 +15,8 @@ from meshpose.geometry.pose import geodesic_distance
 from meshpose.inference.exported import export_estimator, load_exported_model
 from meshpose.inference.predictor import PoseEstimator, SearchSettings
 from schemas.estimator import ENCODER_ONNX, ESTIMATOR_MANIFEST, POSE_GRID_FILE, EstimatorManifest
-from schemas.model import MESH_FILE
+from schemas.merge import read_category_hull
+from schemas.model import HULL_FILE, MESH_FILE
 from schemas.parquet import ArtifactError
 
 # On the smoke model the exported and the torch estimator differ only by the encoder's float rounding under
@@ -40,6 +41,12 @@ def photos(smoke_model_workspace) -> list[str]:
 def test_the_folder_holds_the_four_files_and_a_valid_manifest(exported, smoke_model_workspace):
     for name in (ENCODER_ONNX, MESH_FILE, POSE_GRID_FILE, ESTIMATOR_MANIFEST):
         assert (exported / name).is_file(), name
+    # and the merge's hulls for the silhouette term, as they were
+    source = read_category_hull(smoke_model_workspace / "artifacts" / "merge" / HULL_FILE)
+    hulls = load_exported_model(exported).hulls
+    assert hulls is not None and len(hulls) == len(source)
+    for a, b in zip(hulls, source, strict=True):
+        np.testing.assert_array_equal(a, b)
     manifest = EstimatorManifest.model_validate_json((exported / ESTIMATOR_MANIFEST).read_text())
     model = load_exported_model(exported)
     assert manifest.category == "car" and manifest.settings == model.settings

@@ -77,11 +77,13 @@ def test_array_input_and_given_box_match_the_path_input(estimator, workspace, te
     by_path = located.hypotheses
     image = cv2.cvtColor(cv2.imread(str(workspace / row.path)), cv2.COLOR_BGR2RGB)
     by_array = estimator.predict(image, top_k=2)
-    pred_box = estimator.estimate(image, box=located.crop.box, top_k=2)  # the box the segmentation found
-    assert pred_box.crop.located_by == "box" and pred_box.crop.mask is None
+    # the box the segmentation found, with its mask for the silhouette term
+    pred_box = estimator.estimate(image, box=located.crop.box, top_k=2, object_mask=located.crop.mask)
+    assert pred_box.crop.located_by == "box" and np.array_equal(pred_box.crop.mask, located.crop.mask)
     for a, b, c in zip(by_path, by_array, pred_box.hypotheses, strict=True):
         np.testing.assert_allclose(a.rotation, b.rotation, atol=1e-6)
         np.testing.assert_allclose(a.rotation, c.rotation, atol=1e-6)
+        assert a.score == pytest.approx(c.score)
 
 
 def test_alignment_maps_hypotheses_to_the_object_frame(workspace, estimator, test_rows):
@@ -124,8 +126,8 @@ def test_fit_search_keeps_the_crop_whose_best_hypothesis_scores_highest(estimato
     real = PoseEstimator.estimate_crops
     seen = {}
 
-    def rescored(self, crops, top_k=3):
-        out = real(self, crops, top_k)
+    def rescored(self, crops, top_k=3, masks=None):
+        out = real(self, crops, top_k, masks)
         seen["n"] = len(crops)
         # make the fourth fit the best, whatever the model says
         return [[type(h)(h.rotation, h.azimuth, h.elevation, h.theta, h.score + (10.0 if i == 3 else 0.0))
