@@ -139,7 +139,7 @@ evaluate:
   refine_steps: 30
   background_weight: 0.0
   reference_steps: 300
-  silhouette_weight: 0.0
+  silhouette_weight: 4.0
   protocols: [zero_annotation, upper_bound]
   crop: known
   max_images: null

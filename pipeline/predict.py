@@ -109,7 +109,8 @@ def predict(
                                                              "poses)")] = 3,
     box: Annotated[str | None, typer.Option("--box", metavar="x0,y0,x1,y1",
                                             help="object box in pixels, for every image (default: segment: "
-                                                 "threshold on a white background, else GrabCut)")] = None,
+                                                 "threshold on a white background, else GrabCut); with a box "
+                                                 "there is no mask, and the search's silhouette term is off")] = None,
     alignment: Annotated[Path | None, typer.Option(
         "--alignment", metavar="FILE", dir_okay=False,
         help="3×3 rotation A (.npy, or JSON: 9 numbers or 3×3) mapping the learned frame to an object frame "

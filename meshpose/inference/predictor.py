@@ -108,7 +108,7 @@ class SearchSettings(BaseModel):
     reference_steps: int = Field(300, ge=0, description="reference mode: Adam steps after the best of NeMo's 144 "
                                                         "initial poses (NeMo: 300)")
     silhouette_weight: float = Field(
-        0.0, ge=0, description="weight of the silhouette term added to each top-k hypothesis's score: the mean IoU "
+        4.0, ge=0, description="weight of the silhouette term added to each top-k hypothesis's score: the mean IoU "
                                "of the model's carved hulls, posed by it, with the object's mask "
                                "(meshpose.inference.silhouette; a model without category_hull.npz, or an image "
                                "without a mask, is searched without it); 0 = off, the paper's score")

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
+from meshpose.backends.crop import warp_mask
 from meshpose.geometry.pose import geodesic_distance, pascal_pose_to_rotmat, project_points
 from meshpose.imageio import ImageReadError
 from meshpose.inference.grid import PoseGrid
@@ -84,6 +85,29 @@ def test_array_input_and_given_box_match_the_path_input(estimator, workspace, te
         np.testing.assert_allclose(a.rotation, b.rotation, atol=1e-6)
         np.testing.assert_allclose(a.rotation, c.rotation, atol=1e-6)
         assert a.score == pytest.approx(c.score)
+
+
+def test_the_silhouette_term_needs_the_models_hulls_and_a_mask(estimator, workspace, test_rows):
+    """With a box and no mask the search is the features' alone (as with the term switched off); with the
+    segmentation's mask every hypothesis gains weight × its hulls' agreement."""
+    from meshpose.inference.silhouette import silhouette_agreement
+
+    assert estimator.model.hulls is not None and estimator.search.silhouette_weight > 0
+    image = cv2.cvtColor(cv2.imread(str(workspace / test_rows[2].path)), cv2.COLOR_BGR2RGB)
+    on = PoseEstimator(estimator.model, estimator.search, estimator.grid, crop_fit=0.74)  # one crop for all
+    off = PoseEstimator(estimator.model, estimator.search.model_copy(update={"silhouette_weight": 0.0}),
+                        estimator.grid, crop_fit=0.74)
+    located = on.estimate(image, top_k=2)
+    features_only = off.estimate(image, box=located.crop.box, top_k=2, object_mask=located.crop.mask)
+    box_only = on.estimate(image, box=located.crop.box, top_k=2)
+    assert [h.score for h in box_only.hypotheses] == pytest.approx([h.score for h in features_only.hypotheses])
+    crop_mask = warp_mask(located.crop.mask, located.crop.transform, estimator.camera.image_size)
+    for h in located.hypotheses:
+        twin = min(features_only.hypotheses, key=lambda f: geodesic_distance(f.rotation, h.rotation))
+        assert geodesic_distance(twin.rotation, h.rotation) < 1e-6
+        gain = silhouette_agreement(estimator.model.hulls, h.rotation, crop_mask, estimator.camera)[0]
+        assert gain > 0.3
+        assert h.score == pytest.approx(twin.score + estimator.search.silhouette_weight * gain)
 
 
 def test_alignment_maps_hypotheses_to_the_object_frame(workspace, estimator, test_rows):
