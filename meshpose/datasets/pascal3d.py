@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from meshpose.backends.crop import CropTransform, warp_to_canvas
+from meshpose.backends.crop import CropTransform, centred_transform, warp_to_canvas
 from meshpose.geometry.pose import pascal_pose_to_rotmat
 
 __all__ = ["PascalObject", "PascalRecord", "Pascal3DError", "load_record", "parse_record", "read_image_set",
@@ -176,7 +176,7 @@ def square_crop_transform(box, centre=None, out_size: int = CROP_SIZE,
     scale = box_fraction * out_size / long_side
     if reach > 0:
         scale = min(scale, out_size / 2 / reach)
-    return CropTransform(scale, out_size / 2 - scale * cu, out_size / 2 - scale * cv)
+    return centred_transform((cu, cv), scale, out_size)
 
 
 def crop_square(image: np.ndarray, transform: CropTransform, out_size: int = CROP_SIZE) -> np.ndarray:
