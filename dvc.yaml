@@ -57,6 +57,7 @@ stages:
     - meshpose/backends/crop.py
     - meshpose/backends/onnx_session.py
     - meshpose/backends/segment.py
+    - meshpose/backends/shadow.py
     - meshpose/imageio.py
     - meshpose/parallel.py
     - meshpose/progress.py
@@ -389,6 +390,7 @@ stages:
     - meshpose/backends/onnx_export.py
     - meshpose/backends/onnx_session.py
     - meshpose/backends/segment.py
+    - meshpose/backends/shadow.py
     - meshpose/checkpoints.py
     - meshpose/geometry/__init__.py
     - meshpose/geometry/pose.py

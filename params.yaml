@@ -54,6 +54,7 @@ segment:
   crop_size: 256
   fit: 200
   min_area_fraction: 0.002
+  remove_shadow: true
 generate:
   backend: emulator
   num_views: 84

@@ -49,6 +49,9 @@ class Config(StageConfig):
     crop_size: int = Field(256, ge=32, description="crop side, pixels")
     fit: int = Field(200, ge=8, description="the mask box's long side in the crop, pixels")
     min_area_fraction: float = Field(0.002, ge=0, lt=1, description="smaller masks are rejected")
+    remove_shadow: bool = Field(True, description="threshold: leave the ground shadow on a plain backdrop out of "
+                                                  "the mask (brightness/chromaticity test bounded by edges); "
+                                                  "false = every non-white pixel is object")
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -136,6 +139,8 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
 
 def _options(cfg: Config, backend: str) -> dict:
     options = {"min_area": cfg.min_area_fraction}
+    if backend == "threshold" and not cfg.remove_shadow:
+        options["shadow"] = None
     if backend == "sam_onnx":  # Config guarantees both paths are set
         options |= {"encoder_path": cfg.encoder_path, "decoder_path": cfg.decoder_path}
     return options

@@ -21,6 +21,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from meshpose.backends.shadow import STUDIO_SHADOW, ShadowSettings, ground_shadow
+
 __all__ = [
     "SegmentResult",
     "Segmenter",
@@ -121,17 +123,24 @@ def _box_to_int(box: Box, height: int, width: int) -> tuple[int, int, int, int]:
 
 
 class ThresholdSegmenter:
-    """Non-white pixels (any channel below ``255 − tolerance``), open/close cleanup, largest component.
+    """Non-white pixels (any channel below ``255 − tolerance``) less the ground shadow, open/close cleanup,
+    largest component.
 
     ``box`` (optional) restricts the search to the box. ``kernel``: odd structuring element size in px.
+    ``shadow``: how to find the backdrop's shadow (:func:`meshpose.backends.shadow.ground_shadow`), which a
+    plain threshold keeps as object; ``None`` keeps it.
     """
 
-    def __init__(self, tolerance: int = 20, kernel: int = 3, min_area: float = 0.002):
+    def __init__(self, tolerance: int = 20, kernel: int = 3, min_area: float = 0.002,
+                 shadow: ShadowSettings | None = STUDIO_SHADOW):
         self.tolerance, self.kernel, self.min_area = int(tolerance), int(kernel), float(min_area)
+        self.shadow = shadow
 
     def __call__(self, image: np.ndarray, box: Box | None = None) -> SegmentResult:
         image = _check_image(image)
         fg = (255 - image.min(axis=2).astype(np.int16)) > self.tolerance
+        if self.shadow is not None:
+            fg &= ~ground_shadow(image, fg, self.shadow)
         if box is not None:
             c0, r0, c1, r1 = _box_to_int(box, *image.shape[:2])
             inside = np.zeros_like(fg)
