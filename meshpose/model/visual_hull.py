@@ -2,8 +2,10 @@
 it explains them, and read the object's size off it.
 
 Rotations are object (or instance) frame → camera of the virtual camera (``x_cam = R·X + (0, 0, −D)``, principal
-point (S/2, S/2), ``meshpose.geometry.torch_pose.project_centred_t``). A voxel survives when it projects inside
-at least ``keep_fraction`` of the silhouettes ("robust": a few wrong views do not carve the object away). Used by
+point (S/2, S/2), ``meshpose.geometry.torch_pose.project_centred_t``). A voxel survives when it projects
+inside at least ``keep_fraction`` of the silhouettes of the views whose frame it falls in ("robust": a few wrong
+views do not carve the object away; a view that cuts the object off at its border does not carve what lies beyond
+it), and inside the frame of at least :data:`MIN_SEEN_FRACTION` of the views. Used by
 the orbit calibration (``meshpose.model.orbit_calibration``) and by the few-shot protocol's scale of annotated
 view sets (:func:`known_pose_scale`).
 """
@@ -16,7 +18,9 @@ import torch.nn.functional as F
 
 from meshpose.geometry.torch_pose import project_centred_t
 
-__all__ = ["VisualHull", "hull_extent", "hull_points", "hulls_by_group", "known_pose_scale"]
+__all__ = ["MIN_SEEN_FRACTION", "VisualHull", "hull_extent", "hull_points", "hulls_by_group", "known_pose_scale"]
+
+MIN_SEEN_FRACTION = 0.5  # a voxel outside the frame of most views is not bounded by them: carved
 
 
 class VisualHull:
@@ -53,8 +57,11 @@ class VisualHull:
         inside_img = (cols >= 0) & (cols < S) & (rows >= 0) & (rows < S)
         # one gather of clamped indices, then the inside-the-image test: no boolean-indexed temporaries
         flat = torch.arange(len(R))[:, None] * (S * S) + rows.clamp(0, S - 1) * S + cols.clamp(0, S - 1)
-        inside = self._flat_masks[flat] & inside_img
-        return inside.float().mean(0) >= keep_fraction, uv
+        inside = (self._flat_masks[flat] & inside_img).sum(0)
+        seen = inside_img.sum(0)
+        # a view cannot carve what falls outside its frame (a generated view may cut the object off at the border)
+        kept = (inside >= keep_fraction * seen) & (seen >= MIN_SEEN_FRACTION * len(R)) & (seen > 0)
+        return kept, uv
 
     def consistency(self, R: torch.Tensor, scale: float, keep_fraction: float) -> float:
         """Mean IoU of each view's silhouette with the reprojected robust hull (low resolution)."""
