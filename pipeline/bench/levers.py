@@ -38,7 +38,8 @@ class Row:
 
 
 # each row switches one lever on over the row before; the last row is the default preset
-_NO_SILHOUETTE = ("evaluate.silhouette_weight=0",)
+_SHADOW_KEPT = ("segment.remove_shadow=false",)
+_NO_SILHOUETTE = ("evaluate.silhouette_weight=0", *_SHADOW_KEPT)
 _NO_HULLS = ("merge.hull_alignment=none", "merge.finetune_epochs=2", *_NO_SILHOUETTE)
 _FAITHFUL_MERGE = ("merge.strategy=faithful", *_NO_HULLS)
 PAPER = ("train.orbit_calibration=false", *_FAITHFUL_MERGE)
@@ -50,8 +51,9 @@ ROWS: tuple[Row, ...] = (
     Row("+ robust merge", "flip-aware consensus merge against the growing category mesh", _NO_HULLS),
     Row("+ hull alignment", "the merge's front/back and alignments refined by the instances' carved hulls, 10 "
                             "fine-tune epochs", _NO_SILHOUETTE),
-    Row("+ silhouette term", "the top-k hypotheses rescored by the hulls' silhouette against the mask (the "
-                             "default)", ()),
+    Row("+ silhouette term", "the top-k hypotheses rescored by the hulls' silhouette against the mask",
+        _SHADOW_KEPT),
+    Row("+ shadow-free masks", "segment's masks without the photos' ground shadow (the default)", ()),
 )
 WORLDS = ("hard", "clean", "cad")
 
