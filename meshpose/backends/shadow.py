@@ -31,10 +31,9 @@ class ShadowSettings:
     largest chromaticity distortion of a shadow pixel; canny: (low, high) hysteresis thresholds of the edges a
     shadow may not cross (OpenCV's Sobel-magnitude units, on the grey image after a 3 × 3 Gaussian blur);
     edge_dilation: the edges' half-width in pixels (closes one-pixel gaps in an outline); min_gap: the narrowest
-    opening, in pixels, a shadow is flooded through (an outline broken where paint and shadow are equally
-    bright leaves a narrow gap; 1 = any gap); max_backdrop_spread:
-    the largest median absolute deviation of the border pixels (fraction of full scale, per channel) for the
-    backdrop to count as plain."""
+    opening, in pixels, the flood from the border passes (an outline broken where paint and shadow are equally
+    bright leaves a narrow gap; 1 = any opening); max_backdrop_spread: the largest median absolute deviation of
+    the border pixels (fraction of full scale, per channel) for the backdrop to count as plain."""
 
     brightness: tuple[float, float] = (0.45, 0.97)
     max_chroma: float = 0.02
