@@ -8,7 +8,9 @@
    background inside the crop is kept. A box's size depends on the viewpoint (a car seen from the front has a
    shorter box than from the side), so the predictor tries every fit of :data:`FIT_SEARCH` and keeps the crop
    whose best hypothesis scores highest; :data:`CROP_FIT` (200/256, the fit of the training crops) is the
-   single fit.
+   single fit. Nor does the object's origin, which the model's views are centred on, project to its box's
+   centre; ``SearchSettings.box_centre_shifts_px`` makes the predictor also try crops whose centre is shifted from
+   the box's (``crop_object``'s ``shift_px``) at the chosen fit.
 """
 
 from __future__ import annotations
@@ -147,14 +149,18 @@ def locate_object(image: np.ndarray, box: Box | None = None) -> tuple[Box, str, 
     raise ObjectNotFoundError("; ".join(reasons))
 
 
-def crop_object(image: np.ndarray, box: Box, camera: VirtualCamera, fit: float = CROP_FIT
-                ) -> tuple[np.ndarray, CropTransform]:
+def crop_object(image: np.ndarray, box: Box, camera: VirtualCamera, fit: float = CROP_FIT,
+                shift_px: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, CropTransform]:
     """Crop (H, W, 3) uint8 so the box centre is the image centre and its long side ``fit``·S pixels.
 
-    Returns the (S, S, 3) uint8 crop (white outside the photo) and the original → crop :class:`CropTransform`."""
+    shift_px: (du, dv) crop pixels the crop's centre is moved by from the box centre (the box then lies that much
+    up and to the left of the crop's centre). Returns the (S, S, 3) uint8 crop (white outside the photo) and the
+    original → crop :class:`CropTransform`."""
     S = camera.image_size
     x0, y0, x1, y1 = box
-    return centred_crop(image, ((x0 + x1) / 2.0, (y0 + y1) / 2.0), fit * S / max(x1 - x0, y1 - y0), S)
+    scale = fit * S / max(x1 - x0, y1 - y0)
+    du, dv = (float(s) for s in shift_px)
+    return centred_crop(image, ((x0 + x1) / 2.0 + du / scale, (y0 + y1) / 2.0 + dv / scale), scale, S)
 
 
 def check_rotation(A, what: str = "alignment") -> np.ndarray:

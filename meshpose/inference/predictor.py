@@ -112,6 +112,20 @@ class SearchSettings(BaseModel):
                                "of the model's carved hulls, posed by it, with the object's mask "
                                "(meshpose.inference.silhouette; a model without category_hull.npz, or an image "
                                "without a mask, is searched without it); 0 = off, the paper's score")
+    box_centre_shifts_px: tuple[float, ...] = Field(
+        (-6.0, -3.0, 0.0, 3.0, 6.0),
+        description="box crops (a given box or a segmentation, not the annotation's camera): after the fit search, "
+                    "the crop's centre is also moved by every (du, dv) pair of these shifts (virtual-camera pixels; "
+                    "the object's origin need not project to its box's centre) and the crop whose best hypothesis "
+                    "scores highest is kept (chosen on the validation split, BENCHMARKS.md 'a centre search'); "
+                    "[] = the box's centre only")
+
+    @field_validator("box_centre_shifts_px")
+    @classmethod
+    def _finite_shifts(cls, v):
+        if not all(np.isfinite(s) and abs(s) <= 64.0 for s in v):
+            raise ValueError(f"box_centre_shifts_px must be finite shifts of at most 64 px, got {list(v)}")
+        return tuple(float(s) for s in v)
 
     @field_validator("elevation_deg")
     @classmethod
@@ -324,18 +338,29 @@ class PoseEstimator:
             mask = np.asarray(object_mask, bool)
             if mask.shape != rgb.shape[:2]:
                 raise ValueError(f"object_mask is {mask.shape}, the image {rgb.shape[:2]}")
-        candidates = [crop_object(rgb, box_px, self.camera, fit) for fit in self.crop_fits]
-        crop_masks = None if mask is None else \
-            np.stack([warp_mask(mask, transform, self.camera.image_size) for _, transform in candidates])
-        per_fit = self.estimate_crops(np.stack([crop for crop, _ in candidates]), top_k, crop_masks)
-        best = max(range(len(per_fit)), key=lambda i: per_fit[i][0].score if per_fit[i] else -np.inf)
-        info = CropInfo(box_px, located_by, candidates[best][1], self.camera, rgb.shape[:2], mask,
-                        fit=self.crop_fits[best])
-        hyps = per_fit[best]
+        fit, transform, hyps = self._best_crop(rgb, box_px, mask, [(f, (0.0, 0.0)) for f in self.crop_fits], top_k)
+        shifts = self.search.box_centre_shifts_px
+        if shifts:
+            tries = [(fit, (du, dv)) for du in shifts for dv in shifts if (du, dv) != (0.0, 0.0)]
+            _, shifted, shifted_hyps = self._best_crop(rgb, box_px, mask, tries, top_k)
+            if shifted_hyps and (not hyps or shifted_hyps[0].score > hyps[0].score):
+                transform, hyps = shifted, shifted_hyps
+        info = CropInfo(box_px, located_by, transform, self.camera, rgb.shape[:2], mask, fit=fit)
         A = self.alignment if alignment is None else check_rotation(alignment)
         if A is not None:
             hyps = [aligned(h, A) for h in hyps]
         return Prediction(hyps, info, rgb)
+
+    def _best_crop(self, rgb: np.ndarray, box_px: Box, mask: np.ndarray | None,
+                   tries: list[tuple[float, tuple[float, float]]], top_k: int):
+        """Of the crops of ``box_px`` made with each (fit, centre shift in crop pixels) of ``tries``, the one whose
+        best hypothesis scores highest: (its fit, its original → crop transform, its hypotheses)."""
+        candidates = [crop_object(rgb, box_px, self.camera, fit, shift) for fit, shift in tries]
+        crop_masks = None if mask is None else \
+            np.stack([warp_mask(mask, transform, self.camera.image_size) for _, transform in candidates])
+        per_crop = self.estimate_crops(np.stack([crop for crop, _ in candidates]), top_k, crop_masks)
+        best = max(range(len(per_crop)), key=lambda i: per_crop[i][0].score if per_crop[i] else -np.inf)
+        return tries[best][0], candidates[best][1], per_crop[best]
 
     def align(self, image, azimuth_deg: float, elevation_deg: float, theta_deg: float, box: Box | None = None
               ) -> Alignment:

@@ -94,9 +94,10 @@ def test_the_silhouette_term_needs_the_models_hulls_and_a_mask(estimator, worksp
 
     assert estimator.model.hulls is not None and estimator.search.silhouette_weight > 0
     image = cv2.cvtColor(cv2.imread(str(workspace / test_rows[2].path)), cv2.COLOR_BGR2RGB)
-    on = PoseEstimator(estimator.model, estimator.search, estimator.grid, crop_fit=0.74)  # one crop for all
-    off = PoseEstimator(estimator.model, estimator.search.model_copy(update={"silhouette_weight": 0.0}),
-                        estimator.grid, crop_fit=0.74)
+    one_crop = estimator.search.model_copy(update={"box_centre_shifts_px": ()})  # and crop_fit: one crop for all
+    on = PoseEstimator(estimator.model, one_crop, estimator.grid, crop_fit=0.74)
+    off = PoseEstimator(estimator.model, one_crop.model_copy(update={"silhouette_weight": 0.0}), estimator.grid,
+                        crop_fit=0.74)
     located = on.estimate(image, top_k=2)
     features_only = off.estimate(image, box=located.crop.box, top_k=2, object_mask=located.crop.mask)
     box_only = on.estimate(image, box=located.crop.box, top_k=2)
@@ -148,11 +149,13 @@ def test_fit_search_keeps_the_crop_whose_best_hypothesis_scores_highest(estimato
 
     assert estimator.crop_fits == FIT_SEARCH  # fast mode searches by default
     real = PoseEstimator.estimate_crops
-    seen = {}
+    seen = []
 
     def rescored(self, crops, top_k=3, masks=None):
         out = real(self, crops, top_k, masks)
-        seen["n"] = len(crops)
+        seen.append(len(crops))
+        if len(seen) > 1 and len(crops) != len(self.crop_fits):  # the centre search after the fit search
+            return out
         # make the fourth fit the best, whatever the model says
         return [[type(h)(h.rotation, h.azimuth, h.elevation, h.theta, h.score + (10.0 if i == 3 else 0.0))
                  for h in hyps] for i, hyps in enumerate(out)]
@@ -160,14 +163,53 @@ def test_fit_search_keeps_the_crop_whose_best_hypothesis_scores_highest(estimato
     monkeypatch.setattr(PoseEstimator, "estimate_crops", rescored)
     image = cv2.cvtColor(cv2.imread(str(workspace / test_rows[0].path)), cv2.COLOR_BGR2RGB)
     pred = estimator.estimate(image)
-    assert seen["n"] == len(FIT_SEARCH)
+    assert seen[0] == len(FIT_SEARCH)
     assert pred.crop.fit == FIT_SEARCH[3] and pred.crop.to_dict()["fit"] == FIT_SEARCH[3]
     x0, y0, x1, y1 = pred.crop.box
     assert pred.crop.transform.scale == pytest.approx(FIT_SEARCH[3] * estimator.camera.image_size
                                                       / max(x1 - x0, y1 - y0))
     single = PoseEstimator.load(workspace, grid=COARSE, refine_steps=5, crop_fit=0.78)
+    seen.clear()
     assert single.crop_fits == (0.78,) and single.estimate(image).crop.fit == 0.78
-    assert seen["n"] == 1
+    assert seen[0] == 1
+
+
+
+def test_centre_shifts_keep_the_shifted_crop_only_when_it_scores_higher(workspace, test_rows, monkeypatch):
+    """After the fit search, box_centre_shifts_px tries every (du, dv) pair at the chosen fit; the crop's centre
+    moves by (du, dv) crop pixels, so the box's centre lands at S/2 − (du, dv); the unshifted crop stays when none
+    beats it."""
+    from meshpose.inference.predictor import SearchSettings
+
+    search = SearchSettings(box_centre_shifts_px=(-3.0, 0.0, 3.0), refine_steps=5)
+    estimator = PoseEstimator.load(workspace, search, grid=COARSE, crop_fit=(0.7, 0.8))
+    real = PoseEstimator.estimate_crops
+    calls = []
+
+    def rescored(self, crops, top_k=3, masks=None):
+        out = real(self, crops, top_k, masks)
+        calls.append(len(crops))
+        # the second fit by 10, then the favoured shift by 20 (it beats the unshifted crop whatever the model says)
+        boost, by = [(1, 10.0), (favour, 20.0)][len(calls) - 1]
+        return [[type(h)(h.rotation, h.azimuth, h.elevation, h.theta, h.score + (by if i == boost else 0.0))
+                 for h in hyps] for i, hyps in enumerate(out)]
+
+    monkeypatch.setattr(PoseEstimator, "estimate_crops", rescored)
+    image = cv2.cvtColor(cv2.imread(str(workspace / test_rows[0].path)), cv2.COLOR_BGR2RGB)
+    S = estimator.camera.image_size
+    pairs = [(du, dv) for du in (-3.0, 0.0, 3.0) for dv in (-3.0, 0.0, 3.0) if (du, dv) != (0.0, 0.0)]
+    favour = pairs.index((3.0, -3.0))
+    pred = estimator.estimate(image)
+    assert calls == [2, 8] and pred.crop.fit == 0.8
+    x0, y0, x1, y1 = pred.crop.box
+    assert pred.crop.transform.scale == pytest.approx(0.8 * S / max(x1 - x0, y1 - y0))
+    np.testing.assert_allclose(pred.crop.transform.apply([(x0 + x1) / 2, (y0 + y1) / 2]), [S / 2 - 3, S / 2 + 3])
+
+    calls.clear()
+    favour = -1  # no shifted crop is boosted: their scores stay below the boosted unshifted one
+    pred = estimator.estimate(image)
+    x0, y0, x1, y1 = pred.crop.box
+    np.testing.assert_allclose(pred.crop.transform.apply([(x0 + x1) / 2, (y0 + y1) / 2]), [S / 2, S / 2])
 
 
 # ------------------------------------------------------------------------------------------------ overlay
