@@ -121,7 +121,8 @@ def predict(
     crop_fit: Annotated[str | None, typer.Option(
         "--crop-fit", metavar="F[,F...]",
         help="the box's long side as a fraction of the crop; several: try each, keep the best-scoring crop "
-             "(default: 0.50…0.90 in fast mode, 0.78 in reference mode)")] = None,
+             "(default: 0.50…0.90 in fast mode, 0.78 in reference mode); in fast mode the crop's centre is "
+             "then searched too (evaluate.box_centre_shifts_px of the model's run)")] = None,
 ) -> None:
     from pipeline.cli import guarded
 

@@ -114,11 +114,11 @@ class SearchSettings(BaseModel):
                                "without a mask, is searched without it); 0 = off, the paper's score")
     box_centre_shifts_px: tuple[float, ...] = Field(
         (-6.0, -3.0, 0.0, 3.0, 6.0),
-        description="box crops (a given box or a segmentation, not the annotation's camera): after the fit search, "
-                    "the crop's centre is also moved by every (du, dv) pair of these shifts (virtual-camera pixels; "
-                    "the object's origin need not project to its box's centre) and the crop whose best hypothesis "
-                    "scores highest is kept (chosen on the validation split, BENCHMARKS.md 'a centre search'); "
-                    "[] = the box's centre only")
+        description="fast mode, box crops (a given box or a segmentation, not the annotation's camera): after the "
+                    "fit search, the crop's centre is also moved by every (du, dv) pair of these shifts "
+                    "(virtual-camera pixels; the object's origin need not project to its box's centre) and the crop "
+                    "whose best hypothesis scores highest is kept (chosen on the validation split, BENCHMARKS.md "
+                    "'a centre search for box crops'); [] = the box's centre only")
 
     @field_validator("box_centre_shifts_px")
     @classmethod
@@ -339,7 +339,7 @@ class PoseEstimator:
             if mask.shape != rgb.shape[:2]:
                 raise ValueError(f"object_mask is {mask.shape}, the image {rgb.shape[:2]}")
         fit, transform, hyps = self._best_crop(rgb, box_px, mask, [(f, (0.0, 0.0)) for f in self.crop_fits], top_k)
-        shifts = self.search.box_centre_shifts_px
+        shifts = self.search.box_centre_shifts_px if self.search.mode == "fast" else ()  # as the fit search
         if shifts:
             tries = [(fit, (du, dv)) for du in shifts for dv in shifts if (du, dv) != (0.0, 0.0)]
             _, shifted, shifted_hyps = self._best_crop(rgb, box_px, mask, tries, top_k)

@@ -211,6 +211,11 @@ def test_centre_shifts_keep_the_shifted_crop_only_when_it_scores_higher(workspac
     x0, y0, x1, y1 = pred.crop.box
     np.testing.assert_allclose(pred.crop.transform.apply([(x0 + x1) / 2, (y0 + y1) / 2]), [S / 2, S / 2])
 
+    calls.clear()  # reference mode searches one crop, as it searches one fit
+    reference = PoseEstimator.load(workspace, search.model_copy(update={"mode": "reference", "reference_steps": 0}))
+    reference.estimate(image, top_k=1)
+    assert calls == [1]
+
 
 # ------------------------------------------------------------------------------------------------ overlay
 def test_overlay_is_drawn_on_the_original_image(estimator, workspace, test_rows):
