@@ -340,8 +340,8 @@ class PoseEstimator:
                 raise ValueError(f"object_mask is {mask.shape}, the image {rgb.shape[:2]}")
         fit, transform, hyps = self._best_crop(rgb, box_px, mask, [(f, (0.0, 0.0)) for f in self.crop_fits], top_k)
         shifts = self.search.box_centre_shifts_px if self.search.mode == "fast" else ()  # as the fit search
-        if shifts:
-            tries = [(fit, (du, dv)) for du in shifts for dv in shifts if (du, dv) != (0.0, 0.0)]
+        tries = [(fit, (du, dv)) for du in shifts for dv in shifts if (du, dv) != (0.0, 0.0)]
+        if tries:
             _, shifted, shifted_hyps = self._best_crop(rgb, box_px, mask, tries, top_k)
             if shifted_hyps and (not hyps or shifted_hyps[0].score > hyps[0].score):
                 transform, hyps = shifted, shifted_hyps

@@ -211,6 +211,11 @@ def test_centre_shifts_keep_the_shifted_crop_only_when_it_scores_higher(workspac
     x0, y0, x1, y1 = pred.crop.box
     np.testing.assert_allclose(pred.crop.transform.apply([(x0 + x1) / 2, (y0 + y1) / 2]), [S / 2, S / 2])
 
+    calls.clear()  # a shift of 0 alone is the box's centre: nothing more to try
+    PoseEstimator.load(workspace, search.model_copy(update={"box_centre_shifts_px": (0.0,)}), grid=COARSE,
+                       crop_fit=0.8).estimate(image)
+    assert calls == [1]
+
     calls.clear()  # reference mode searches one crop, as it searches one fit
     reference = PoseEstimator.load(workspace, search.model_copy(update={"mode": "reference", "reference_steps": 0}))
     reference.estimate(image, top_k=1)
