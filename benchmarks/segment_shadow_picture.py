@@ -19,6 +19,7 @@ import torch
 
 from meshpose.backends.segment import ThresholdSegmenter
 from meshpose.geometry.pose import pascal_pose_to_extrinsics
+from meshpose.imageio import read_image_rgb
 from meshpose.render import object_to_camera, rasterize
 from schemas.npz import read_npz
 from schemas.parquet import read_rows
@@ -55,8 +56,6 @@ def main() -> None:
     plain, shadow_free = ThresholdSegmenter(shadow=None), ThresholdSegmenter()
     ious, tiles = {"plain": [], "shadow-free": []}, []
     for row in [r for r in images(ws) if r.split == "test"]:
-        from meshpose.imageio import read_image_rgb
-
         photo = read_image_rgb(ws.resolve(row.path)).image
         truth = true_silhouette(ws, gt[row.image_id], cams[row.image_id], photo.shape[:2])
         masks = {"plain": plain(photo).mask, "shadow-free": shadow_free(photo).mask}
