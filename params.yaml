@@ -128,6 +128,7 @@ merge:
   finetune_epochs: 10
   anchor: null
   hull_alignment: register
+  level_frame: true
   hull_min_asymmetry: 0.03
 upper_bound:
   enabled: true
@@ -144,6 +145,7 @@ evaluate:
   box_centre_shifts_px: [-6.0, -3.0, 0.0, 3.0, 6.0]
   protocols: [zero_annotation, upper_bound]
   crop: known
+  alignment: yaw
   max_images: null
   overlays: 6
 few_shot:

@@ -3,13 +3,22 @@ protocol's hypotheses into its table rows (``schemas.evaluate``), shared by eval
 
 from __future__ import annotations
 
+from typing import Literal, get_args
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from meshpose.geometry.pose import geodesic_distance
+from meshpose.geometry.so3 import nearest_turn_about_up
 
-__all__ = ["rotation_errors_deg", "summarize_errors", "alignment_from_one", "oracle_alignment", "stack_hypotheses",
-           "acc30_over_aligners", "score_protocol"]
+__all__ = ["AlignmentKind", "ALIGNMENT_KINDS", "rotation_errors_deg", "summarize_errors", "alignment_from_one",
+           "DEFAULT_ALIGNMENT_KIND", "oracle_alignment", "stack_hypotheses", "acc30_over_aligners", "score_protocol"]
+
+AlignmentKind = Literal["rotation", "yaw"]
+ALIGNMENT_KINDS: tuple[str, ...] = get_args(AlignmentKind)
+# evaluate.alignment's default and `pipeline align --kind`'s (chosen on the validation split: BENCHMARKS.md
+# "one-image alignment about up"); "rotation" is the paper's
+DEFAULT_ALIGNMENT_KIND: AlignmentKind = "yaw"
 
 
 def rotation_errors_deg(R_pred, R_gt) -> np.ndarray:
@@ -30,10 +39,20 @@ def summarize_errors(errors_deg) -> dict[str, float]:
             "median_deg": float(np.median(e)), "count": int(e.size)}
 
 
-def alignment_from_one(R_pred_one, R_gt_one) -> np.ndarray:
+def alignment_from_one(R_pred_one, R_gt_one, kind: AlignmentKind = DEFAULT_ALIGNMENT_KIND) -> np.ndarray:
     """The zero-annotation protocol's R_align from one annotated image: the learned frame relates to the
-    object frame by a fixed rotation A with R_gt = R_pred·A, so A = R_predᵀ·R_gt. Apply as ``R_pred @ A``."""
-    return np.asarray(R_pred_one).T @ np.asarray(R_gt_one)
+    object frame by a fixed rotation A with R_gt = R_pred·A, so A = R_predᵀ·R_gt. Apply as ``R_pred @ A``.
+
+    kind: ``"rotation"`` — that A (the paper: the aligner's whole error, elevation and roll included, passes to
+    every image it aligns); ``"yaw"`` — the turn about up nearest it (``nearest_turn_about_up``): both frames are
+    upright (the learned frame is an instance frame, levelled by orbit calibration), so one image need only fix
+    the azimuth offset."""
+    A = np.asarray(R_pred_one, np.float64).T @ np.asarray(R_gt_one, np.float64)
+    if kind == "rotation":
+        return A
+    if kind == "yaw":
+        return nearest_turn_about_up(A)
+    raise ValueError(f"alignment kind must be one of {ALIGNMENT_KINDS}, got {kind!r}")
 
 
 def oracle_alignment(R_pred, R_gt) -> np.ndarray:
@@ -60,9 +79,9 @@ def stack_hypotheses(hyps: list[list]) -> np.ndarray:
     return R
 
 
-def acc30_over_aligners(R_top1, R_gt) -> list[float]:
+def acc30_over_aligners(R_top1, R_gt, kind: AlignmentKind = DEFAULT_ALIGNMENT_KIND) -> list[float]:
     """[mean, min, max] over every choice j of the aligner image of the Acc30 of the others aligned by j
-    (:func:`alignment_from_one`). R_top1, R_gt: (N, 3, 3)."""
+    (:func:`alignment_from_one` of ``kind``). R_top1, R_gt: (N, 3, 3)."""
     R_top1, R_gt = np.asarray(R_top1, float), np.asarray(R_gt, float)
     n = len(R_gt)
     if n < 2:
@@ -73,7 +92,7 @@ def acc30_over_aligners(R_top1, R_gt) -> list[float]:
         if not np.isfinite(R_top1[j]).all():  # a missing top-1 aligns nothing
             per.append(0.0)
             continue
-        e = rotation_errors_deg(R_top1[others] @ alignment_from_one(R_top1[j], R_gt[j]), R_gt[others])
+        e = rotation_errors_deg(R_top1[others] @ alignment_from_one(R_top1[j], R_gt[j], kind), R_gt[others])
         per.append(float(np.mean(e < 30)))
     return [float(np.mean(per)), float(np.min(per)), float(np.max(per))]
 

@@ -2,9 +2,11 @@
 zero-annotation model's learned frame to your object frame, from one photo you annotated.
 
 Predicts the photo, composes A = R_predᵀ·R_true from the angles given (the zero-annotation protocol's
-``alignment_from_one``) and writes the JSON that ``pipeline predict --alignment`` reads, plus ``<out stem>.png``:
-your pose drawn on the photo (the aligned prediction of this photo is your pose by construction), so you can
-check that the angles mean what you meant. Angles are PASCAL3D+'s, in degrees.
+``alignment_from_one``; with ``--kind yaw`` only its turn about up, so the photo's own elevation and roll errors
+do not tilt every later prediction) and writes the JSON that ``pipeline predict --alignment`` reads, plus
+``<out stem>.png``: the photo's aligned prediction drawn on it (your pose by construction, or with ``yaw`` your
+azimuth at the model's elevation and roll), so you can check that the angles mean what you meant. Angles are
+PASCAL3D+'s, in degrees.
 """
 
 from __future__ import annotations
@@ -31,30 +33,39 @@ def align(
                                       help="the alignment JSON to write")] = Path("alignment.json"),
     box: Annotated[str | None, typer.Option("--box", metavar="x0,y0,x1,y1",
                                             help="the object's box in pixels (default: segment)")] = None,
+    kind: Annotated[str | None, typer.Option(
+        "--kind", metavar="rotation|yaw", help="what the photo fixes of the learned frame: 'rotation' (all of it, "
+                                               "the paper) or 'yaw' (its turn about up only); default: the model's "
+                                               "run's evaluate.alignment")] = None,
 ) -> None:
     from pipeline.cli import guarded
 
-    guarded(_align)(photo, azimuth, elevation, theta, model, out, box)
+    guarded(_align)(photo, azimuth, elevation, theta, model, out, box, kind)
 
 
-def _align(photo: Path, azimuth: float, elevation: float, theta: float, model: Path, out: Path, box_text) -> None:
+def _align(photo: Path, azimuth: float, elevation: float, theta: float, model: Path, out: Path, box_text,
+           kind: str | None) -> None:
     import cv2
     import numpy as np
     from rich.markup import escape
 
     from meshpose.inference.predictor import PoseEstimator, resolve_model_dir
+    from meshpose.metrics import ALIGNMENT_KINDS
     from pipeline.cli import console
-    from pipeline.predict import parse_box, search_settings_of
+    from pipeline.predict import alignment_kind_of, parse_box, search_settings_of
     from schemas.io import atomic_write_text
 
     folder = resolve_model_dir(model)
+    kind = alignment_kind_of(folder) if kind is None else kind
+    if kind not in ALIGNMENT_KINDS:
+        raise typer.BadParameter(f"--kind must be one of {', '.join(ALIGNMENT_KINDS)}, got {kind!r}")
     estimator = PoseEstimator.load(folder, search_settings_of(folder))
-    result = estimator.align(photo, azimuth, elevation, theta, box=parse_box(box_text))
+    result = estimator.align(photo, azimuth, elevation, theta, box=parse_box(box_text), kind=kind)
     best = result.prediction.hypotheses[0]
     record = {"alignment": np.asarray(result.A, float).tolist(),
               "from": {"image": str(photo), "azimuth_deg": azimuth, "elevation_deg": elevation, "theta_deg": theta,
                        "box": list(result.prediction.crop.box), "learned_rotation": best.rotation.tolist(),
-                       "score": float(best.score)},
+                       "score": float(best.score), "kind": kind},
               "model": str(folder), "category": estimator.category,
               "convention": "R_object = R_learned · alignment (rotations map a frame to the camera)"}
     out.parent.mkdir(parents=True, exist_ok=True)

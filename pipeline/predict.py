@@ -226,6 +226,19 @@ def search_settings_of(model_dir: Path):
     return SearchSettings.from_section(load_params(params_file).get("evaluate"))
 
 
+def alignment_kind_of(model_dir: Path) -> str:
+    """The one-image alignment a model's run evaluated with: the ``evaluate.alignment`` of the workspace's
+    params.yaml when the model folder sits in a workspace (``<ws>/artifacts/<stage>``); else the default
+    (``meshpose.metrics.DEFAULT_ALIGNMENT_KIND``)."""
+    from meshpose.metrics import DEFAULT_ALIGNMENT_KIND
+    from pipeline.params import PARAMS_FILE, load_params
+
+    params_file = Path(model_dir).resolve().parent.parent / PARAMS_FILE
+    if not params_file.is_file():
+        return DEFAULT_ALIGNMENT_KIND
+    return str((load_params(params_file).get("evaluate") or {}).get("alignment", DEFAULT_ALIGNMENT_KIND))
+
+
 def _mode(mode: str) -> Literal["fast", "reference"]:
     return "reference" if mode == "reference" else "fast"
 

@@ -58,6 +58,8 @@ class Metrics(BaseModel):
     upper_bound: ProtocolMetrics | None = None
     mode: str = Field(description="'fast' or 'reference'")
     crop: str = Field(default="known", description="'known' or 'segment': how the test photos were cropped")
+    alignment: str = Field(default="rotation", description="'rotation' or 'yaw': what one annotated image fixed "
+                                                           "of the learned frame (meshpose.metrics.alignment_from_one)")
     ratio_to_upper_bound: float | None = Field(default=None, description="zero-annotation / upper-bound acc30, both "
                                                                          "averaged over every aligner image")
 

@@ -20,6 +20,8 @@ from pydantic import Field
 from meshpose.inference.model import is_model_folder, load_category_model
 from meshpose.inference.predictor import PoseEstimator, SearchSettings
 from meshpose.metrics import (
+    DEFAULT_ALIGNMENT_KIND,
+    AlignmentKind,
     acc30_over_aligners,
     alignment_from_one,
     oracle_alignment,
@@ -58,6 +60,12 @@ class Config(StageConfig, SearchSettings):
     crop: Literal["known", "segment"] = Field(
         "known", description="test crops: 'known' = the annotation's object centre and scale (the paper's "
                              "protocol); 'segment' = segment's box and the fit search (what `pipeline predict` does)")
+    alignment: AlignmentKind = Field(
+        DEFAULT_ALIGNMENT_KIND,
+        description="what the one annotated image fixes of the learned frame: 'rotation' = the whole rotation "
+                    "A = R_predᵀ·R_true (the paper; the aligner's elevation and roll errors pass to every image), "
+                    "'yaw' = only its turn about up (the learned frame is upright, levelled by orbit calibration); "
+                    "also the upper bound's aligned diagnostics")
     max_images: int | None = Field(None, ge=1, description="evaluate only the first N test images")
     overlays: int = Field(6, ge=0, description="pose-overlay PNGs written for the first N test images")
 
@@ -90,39 +98,40 @@ def seed_aligner(n: int, seed: int) -> int:
     return int(np.random.default_rng([seed, 11]).integers(n))
 
 
-def _aligned(R: np.ndarray, R_gt: np.ndarray, aligner: int) -> np.ndarray:
+def _aligned(R: np.ndarray, R_gt: np.ndarray, aligner: int, kind: AlignmentKind) -> np.ndarray:
     """(N, k, 3, 3) hypotheses aligned by image ``aligner``'s top-1 (unchanged when it has none)."""
     if not np.isfinite(R[aligner, 0]).all():
         return R
-    return R @ alignment_from_one(R[aligner, 0], R_gt[aligner])
+    return R @ alignment_from_one(R[aligner, 0], R_gt[aligner], kind)
 
 
-def alignment_diagnostics(tests: TestSet, hyps, aligner: int) -> dict:
-    """Acc30 over every choice of aligner, under the seed's aligner, and with the least-squares alignment."""
+def alignment_diagnostics(tests: TestSet, hyps, aligner: int, kind: AlignmentKind) -> dict:
+    """Acc30 over every choice of aligner and under the seed's aligner (one-image alignments of ``kind``), and
+    with the least-squares rotation (a diagnostic of the frame's consistency, whatever the kind)."""
     R_top1, R_gt = stack_hypotheses(hyps)[:, 0], tests.rotations
     n = len(R_gt)
     keep = np.arange(n) != aligner
-    seed_err = rotation_errors_deg(_aligned(R_top1[:, None], R_gt, aligner)[:, 0], R_gt)[keep]
+    seed_err = rotation_errors_deg(_aligned(R_top1[:, None], R_gt, aligner, kind)[:, 0], R_gt)[keep]
     finite = np.isfinite(R_top1).all(axis=(1, 2))
     oracle = rotation_errors_deg(R_top1[finite] @ oracle_alignment(R_top1[finite], R_gt[finite]), R_gt[finite]) \
         if finite.any() else np.array([180.0])
-    over = acc30_over_aligners(R_top1, R_gt)
+    over = acc30_over_aligners(R_top1, R_gt, kind)
     return {"acc30_over_aligners": over, "acc30_mean_over_aligners": over[0],
             "acc30_seed_aligned": float(np.mean(seed_err < 30)) if keep.any() else 0.0,
             "acc30_oracle_alignment": float(np.sum(oracle < 30) / n)}
 
 
-def zero_annotation(tests: TestSet, hyps, seed: int):
+def zero_annotation(tests: TestSet, hyps, seed: int, kind: AlignmentKind = DEFAULT_ALIGNMENT_KIND):
     """The zero-annotation protocol: the seed's aligner image aligns the frame and is left out; diagnostics of
     the aligner's choice and of the frame's best possible alignment."""
     R = stack_hypotheses(hyps)
     n = len(R)
     aligner = seed_aligner(n, seed)
-    metrics, rows, errors = score_protocol(tests.ids, _aligned(R, tests.rotations, aligner), tests.rotations,
+    metrics, rows, errors = score_protocol(tests.ids, _aligned(R, tests.rotations, aligner, kind), tests.rotations,
                                            "zero_annotation", tests.category, np.arange(n) != aligner, aligner,
                                            _scores(hyps, R.shape[1]))
     metrics = metrics.model_copy(update={"aligner_image": tests.ids[aligner],
-                                         **alignment_diagnostics(tests, hyps, aligner)})
+                                         **alignment_diagnostics(tests, hyps, aligner, kind)})
     return metrics, rows, errors
 
 
@@ -163,7 +172,7 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
         hyps, crops = estimate_test_set(estimator, tests, cfg.crop)
         if protocol == "zero_annotation":
             seconds_per_image = (time.time() - t0) / len(tests)
-            metrics, proto_rows, errs = zero_annotation(tests, hyps, base.seed)
+            metrics, proto_rows, errs = zero_annotation(tests, hyps, base.seed, cfg.alignment)
             crops_for_pictures = (crops, estimator.camera)
         else:  # in the object frame as it is, and under the same one-image alignments as zero-annotation
             R = stack_hypotheses(hyps)
@@ -171,14 +180,15 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
                                                        scores=_scores(hyps, R.shape[1]))
             aligner = seed_aligner(len(tests), base.seed)
             metrics = metrics.model_copy(update={"aligner_image": tests.ids[aligner],
-                                                 **alignment_diagnostics(tests, hyps, aligner)})
+                                                 **alignment_diagnostics(tests, hyps, aligner, cfg.alignment)})
             crops_for_pictures = crops_for_pictures or (crops, estimator.camera)
             seconds_per_image = seconds_per_image or (time.time() - t0) / len(tests)
         results.append(metrics)
         rows += proto_rows
         errors[protocol] = errs
     write_rows(out / "predictions.parquet", rows, PredictionRow)
-    report = Metrics.of(results, mode=cfg.mode, crop=cfg.crop, ratio_to_upper_bound=_ratio(results))
+    report = Metrics.of(results, mode=cfg.mode, crop=cfg.crop, alignment=cfg.alignment,
+                        ratio_to_upper_bound=_ratio(results))
     atomic_write_text(ws.root / "artifacts" / "metrics.json", report.model_dump_json(indent=2))
     if crops_for_pictures is not None:
         write_pictures(ws, out, tests, rows, errors, *crops_for_pictures, cfg.overlays)

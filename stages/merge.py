@@ -6,7 +6,8 @@ poses P'_n = P_n·R*ᵀ (the paper's P_n·R*, see meshpose.model.merge.compose_v
 check applied (its flagged views left out or turned, as train did). With ``hull_alignment`` the front/back of
 every merged alignment is decided again by the instances' carved visual hulls ('flips'), and optionally each
 alignment is refined by registering its hull onto the anchor's ('register'), before the features are averaged
-again (meshpose.model.hull_alignment). Writes a category
+again (meshpose.model.hull_alignment). With ``level_frame`` the finished model is turned so that the merged
+instances' mean up is its up (meshpose.model.merge.levelling_rotation). Writes a category
 model folder (``schemas.model``): evaluate scores it, ``pipeline predict`` uses it. Like train, it never reads
 ground truth.
 """
@@ -22,7 +23,7 @@ from pydantic import Field
 
 from meshpose.inference.model import load_encoder, save_category_model
 from meshpose.model.hull_alignment import front_back_asymmetry, hull_aligned, hulls_tell_front_from_back
-from meshpose.model.merge import MergeSettings, category_from_alignments
+from meshpose.model.merge import MergeSettings, category_from_alignments, levelling_rotation
 from meshpose.model.orbit_calibration import view_silhouettes
 from meshpose.model.trainer import TrainConfig, finetune_category_mesh
 from meshpose.model.visual_hull import hull_points
@@ -58,6 +59,11 @@ class Config(StageConfig, MergeSettings):
                             "of trusting the features; 'register': also refine each alignment by ICP of its hull "
                             "onto the anchor's; 'none' = the paper, and the choice for aeroplanes, whose instances "
                             "differ too much for the hulls' verdicts (BENCHMARKS.md). Gated by hull_min_asymmetry")
+    level_frame: bool = Field(
+        True, description="turn the finished category model (vertices, hulls, alignments) so that the merged "
+                           "instances' mean up axis is its up (meshpose.model.merge.levelling_rotation): the "
+                           "anchor's frame is upright only up to its own orbit-calibration error, the mean of the "
+                           "instances' averages it out")
     hull_min_asymmetry: float = Field(
         0.03, ge=0.0, description="hull_alignment acts only when the instances' hulls can tell front from back: the "
                                   "median over merged instances of front_back_asymmetry (each hull carved from its "
@@ -98,8 +104,12 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     chosen = [inst for inst in instances if merged.merged[inst.mesh_index]]
     features, encoder = finetune_category(ws, base, train_cfg, cfg.finetune_epochs, meshes, chosen, rotations,
                                           features, encoder)
+    level = levelling_rotation(rotations, merged.merged) if cfg.level_frame else np.eye(3)
+    rotations = level @ rotations          # a rigid change of the category frame: the features stay on their vertices
+    vertices = (np.asarray(meshes.vertices, np.float64) @ level.T).astype(np.float32) if cfg.level_frame \
+        else meshes.vertices
     category_hulls = [hulls[i] @ rotations[i].T for i in np.flatnonzero(merged.merged)]
-    outputs = save_category_model(out, encoder, settings.model_copy(update={"frame": "learned"}), meshes.vertices,
+    outputs = save_category_model(out, encoder, settings.model_copy(update={"frame": "learned"}), vertices,
                                   meshes.faces, features.numpy(), meshes.clutter, category_hulls)
     rows = [AlignmentRow(object_id=inst.object_id, mesh_index=inst.mesh_index,
                          rotation=rotations[inst.mesh_index].ravel().tolist(),
@@ -117,6 +127,8 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
                          outputs=[*outputs, out / "alignments.parquet"])
     result.counts = {"instances": num, "merged": int(np.sum(merged.merged)), "anchor": anchor,
                      "hull_flipped": int(turned.sum()), "hulls_used": int(hulls_used)}
+    if cfg.level_frame:
+        result.counts["levelled_x10deg"] = round(10 * float(np.degrees(np.arccos(np.clip(level[2, 2], -1, 1)))))
     if np.isfinite(median_asymmetry):
         result.counts["hull_asymmetry_x1000"] = round(1000 * median_asymmetry)
     return finish_stage(ws, STAGE, {"base": base.model_dump(), STAGE: cfg.model_dump(),

@@ -1,4 +1,5 @@
-"""Rotation sets: uniform random rotations, a near-uniform deterministic SO(3) grid, PASCAL pose grids."""
+"""Rotation sets: uniform random rotations, a near-uniform deterministic SO(3) grid, PASCAL pose grids; the turn
+about the up axis nearest a rotation."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ from scipy.spatial.transform import Rotation
 
 from meshpose.geometry.pose import pascal_pose_to_rotmat
 
-__all__ = ["random_rotations", "super_fibonacci_rotations", "pascal_pose_grid", "rotations_near"]
+__all__ = ["random_rotations", "super_fibonacci_rotations", "pascal_pose_grid", "rotations_near",
+           "nearest_turn_about_up"]
 
 
 def random_rotations(n: int, seed: int = 0) -> np.ndarray:
@@ -43,3 +45,14 @@ def rotations_near(center, n: int, max_angle: float, seed: int = 0) -> np.ndarra
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
     angle = rng.uniform(0, max_angle, size=(n, 1))
     return np.asarray(center) @ Rotation.from_rotvec(axis * angle).as_matrix()
+
+
+def nearest_turn_about_up(R) -> np.ndarray:
+    """The rotation about z (the frames' up axis) nearest ``R`` in the Frobenius norm: ``Rz(ψ)`` with
+    ψ = atan2(R₁₀ − R₀₁, R₀₀ + R₁₁), the maximiser of tr(Rz(ψ)ᵀ·R). R: (..., 3, 3) → (..., 3, 3) float64."""
+    R = np.asarray(R, np.float64)
+    psi = np.arctan2(R[..., 1, 0] - R[..., 0, 1], R[..., 0, 0] + R[..., 1, 1])
+    c, s = np.cos(psi), np.sin(psi)
+    out = np.zeros(R.shape)
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1], out[..., 2, 2] = c, -s, s, c, 1.0
+    return out

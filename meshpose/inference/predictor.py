@@ -10,10 +10,10 @@ evaluate, ``pipeline predict``, the Python API and the benchmarks all go through
 Frames. A hypothesis's ``rotation`` maps the model's frame to the camera of the crop (x_cam = R·X + (0, 0,
 −distance)); its angles are the PASCAL3D+ (azimuth, elevation, theta) of that rotation, radians. A
 zero-annotation model's frame is the *learned category frame* (the anchor instance's frame: its input camera
-sits at azimuth 0, elevation 0), not a data set's object frame: the two differ by one fixed rotation A. As in the
-zero-annotation protocol, one annotated image gives it, ``A = R_predᵀ·R_true``
-(:func:`meshpose.metrics.alignment_from_one`); pass it as ``alignment`` and every hypothesis is returned as
-``R·A`` (object frame → camera), with its angles recomputed.
+sits at azimuth 0, and with orbit calibration the frame is upright), not a data set's object frame: the two differ
+by one fixed rotation A. As in the zero-annotation protocol, one annotated image gives it, ``A = R_predᵀ·R_true``
+or only its turn about up (:func:`meshpose.metrics.alignment_from_one`); pass it as ``alignment`` and every
+hypothesis is returned as ``R·A`` (object frame → camera), with its angles recomputed.
 
 Overlay. :meth:`PoseEstimator.overlay` draws a hypothesis on the *original* image: the frame's axes (x red,
 y green, z blue) and the box of the category's mean half-extents (:data:`CATEGORY_HALF_EXTENTS`, the mean of the
@@ -58,6 +58,7 @@ from schemas.model import is_model_folder
 if TYPE_CHECKING:       # torch is imported only where a torch model needs it: an exported model runs without it
     from meshpose.inference.grid import PoseGrid
     from meshpose.inference.model import CategoryModel
+    from meshpose.metrics import AlignmentKind
 
 __all__ = ["SearchSettings", "PoseEstimator", "Prediction", "Alignment", "PoseHypothesis", "CATEGORY_HALF_EXTENTS",
            "DEFAULT_HALF_EXTENT", "resolve_model_dir", "aligned", "caption", "degree_axis", "check_degree_grid"]
@@ -152,7 +153,8 @@ class SearchSettings(BaseModel):
 class Alignment:
     """The result of :meth:`PoseEstimator.align`: the alignment A (3, 3) float64 (learned frame ← object frame,
     ``R_object = R·A``), the photo's unaligned prediction, and its best hypothesis in the object frame (the
-    user's own pose, by construction: draw it to check the angles given)."""
+    user's own pose, by construction — its azimuth only for a ``'yaw'`` alignment: draw it to check the angles
+    given)."""
 
     A: np.ndarray
     prediction: Prediction
@@ -362,24 +364,26 @@ class PoseEstimator:
         best = max(range(len(per_crop)), key=lambda i: per_crop[i][0].score if per_crop[i] else -np.inf)
         return tries[best][0], candidates[best][1], per_crop[best]
 
-    def align(self, image, azimuth_deg: float, elevation_deg: float, theta_deg: float, box: Box | None = None
-              ) -> Alignment:
+    def align(self, image, azimuth_deg: float, elevation_deg: float, theta_deg: float, box: Box | None = None,
+              kind: AlignmentKind | None = None) -> Alignment:
         """The alignment of the learned frame to an object frame from one photo the user annotated.
 
         As the zero-annotation protocol does with its one annotated image
         (:func:`meshpose.metrics.alignment_from_one`): the photo's best hypothesis R (learned frame → camera) and
         the given pose R_true (object frame → camera, PASCAL3D+ angles in degrees: azimuth, elevation, in-plane
-        theta) give A = Rᵀ·R_true. Pass A as ``alignment`` (or ``pipeline predict --alignment``) and every
-        prediction comes in the object frame. ``image``, ``box``: as :meth:`estimate`."""
+        theta) give A = Rᵀ·R_true; ``kind='yaw'``: only its turn about up, so the photo's own elevation and roll
+        errors do not tilt every later prediction (None: ``meshpose.metrics.DEFAULT_ALIGNMENT_KIND``). Pass A as
+        ``alignment`` (or ``pipeline predict --alignment``) and every prediction comes in the object frame.
+        ``image``, ``box``: as :meth:`estimate`."""
         from meshpose.geometry.pose import pascal_pose_to_rotmat
-        from meshpose.metrics import alignment_from_one
+        from meshpose.metrics import DEFAULT_ALIGNMENT_KIND, alignment_from_one
 
         pred = self.estimate(image, box, top_k=1, alignment=np.eye(3))
         if not pred.hypotheses:
             raise ValueError("no pose hypothesis for the photo")
         best = pred.hypotheses[0]
         R_true = pascal_pose_to_rotmat(*np.radians([azimuth_deg, elevation_deg, theta_deg]))
-        A = check_rotation(alignment_from_one(best.rotation, R_true))
+        A = check_rotation(alignment_from_one(best.rotation, R_true, kind or DEFAULT_ALIGNMENT_KIND))
         return Alignment(A, pred, aligned(best, A))
 
     def estimate_crops(self, crops: np.ndarray, top_k: int | None = None, masks=None) -> list[list[PoseHypothesis]]:

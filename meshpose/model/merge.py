@@ -22,6 +22,7 @@ from typing import Literal
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial.transform import Rotation
 
 from meshpose.model.alignment import (
     AlignmentHypothesis,
@@ -40,7 +41,9 @@ from meshpose.model.sphere_features import (
 )
 
 __all__ = ["MergeSettings", "MergeResult", "merge_faithful", "merge_robust", "merge_meshes", "category_from_alignments",
-           "compose_view_rotations"]
+           "compose_view_rotations", "levelling_rotation", "LEVEL_MAX_TILT_DEG"]
+
+LEVEL_MAX_TILT_DEG = 30.0  # an instance whose up is further from the anchor's is misaligned, not miscalibrated
 
 
 class MergeSettings(BaseModel):
@@ -438,6 +441,34 @@ def category_from_alignments(vertices, features, R_anchor_from_i, merged, anchor
         if i != anchor:
             total = total + aligned_features(table.vertices, F[i], R[i], mode, k, table)
     return unit_rows(total)
+
+
+def levelling_rotation(R_anchor_from_i, merged) -> np.ndarray:
+    """The smallest rotation L that turns the merged instances' mean up axis onto the anchor frame's z.
+
+    Every instance frame is upright only up to its own orbit-calibration error, so the anchor frame — the
+    category frame — carries one instance's tilt. Each merged instance's up, seen in the anchor frame (R_i·z),
+    is the true up plus that instance's error; their mean (the anchor's own z included; ups more than
+    :data:`LEVEL_MAX_TILT_DEG` from the anchor's left out as misaligned) averages the errors out.
+
+    Args:
+        R_anchor_from_i: (Y, 3, 3) X_anchor = R·X_i; merged: (Y,) bool.
+    Returns:
+        (3, 3) float64 L (identity when nothing tilts): the levelled frame is X' = L·X_anchor (vertices and hulls
+        turned by L, alignments L·R_anchor_from_i, a hypothesis R becomes R·Lᵀ).
+    """
+    R = np.asarray(R_anchor_from_i, np.float64)
+    ups = R[np.asarray(merged, bool)][:, :, 2]  # R·z
+    ups = ups[ups[:, 2] >= np.cos(np.radians(LEVEL_MAX_TILT_DEG))]
+    if not len(ups):
+        return np.eye(3)
+    mean_up = ups.mean(axis=0)
+    mean_up /= np.linalg.norm(mean_up)
+    axis = np.cross(mean_up, (0.0, 0.0, 1.0))
+    sin = float(np.linalg.norm(axis))
+    if sin < 1e-12:
+        return np.eye(3)
+    return Rotation.from_rotvec(axis / sin * np.arctan2(sin, float(mean_up[2]))).as_matrix()
 
 
 # ============================================================================ poses and cycles

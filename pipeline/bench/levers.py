@@ -38,14 +38,16 @@ class Row:
 
 
 # each row switches one lever on over the row before; the last row is the default preset
-_SHADOW_KEPT = ("segment.remove_shadow=false",)
+_TILTED_FRAME = ("merge.level_frame=false",)
+_FULL_ALIGNMENT = ("evaluate.alignment=rotation", *_TILTED_FRAME)
+_SHADOW_KEPT = ("segment.remove_shadow=false", *_FULL_ALIGNMENT)
 _NO_SILHOUETTE = ("evaluate.silhouette_weight=0", *_SHADOW_KEPT)
 _NO_HULLS = ("merge.hull_alignment=none", "merge.finetune_epochs=2", *_NO_SILHOUETTE)
 _FAITHFUL_MERGE = ("merge.strategy=faithful", *_NO_HULLS)
 PAPER = ("train.orbit_calibration=false", *_FAITHFUL_MERGE)
 ROWS: tuple[Row, ...] = (
     Row("paper", "the paper: P_y = I (nominal LookAt poses), faithful single-anchor merge, 2 fine-tune epochs, "
-                 "the features' score alone", PAPER),
+                 "the features' score alone, the one image's whole rotation aligns", PAPER),
     Row("+ orbit calibration", "each view set's input camera estimated from its silhouettes; true orbit",
         _FAITHFUL_MERGE),
     Row("+ robust merge", "flip-aware consensus merge against the growing category mesh", _NO_HULLS),
@@ -53,7 +55,11 @@ ROWS: tuple[Row, ...] = (
                             "fine-tune epochs", _NO_SILHOUETTE),
     Row("+ silhouette term", "the top-k hypotheses rescored by the hulls' silhouette against the mask",
         _SHADOW_KEPT),
-    Row("+ shadow-free masks", "segment's masks without the photos' ground shadow (the default)", ()),
+    Row("+ shadow-free masks", "segment's masks without the photos' ground shadow", _FULL_ALIGNMENT),
+    Row("+ alignment about up", "the one annotated image fixes only the learned frame's turn about up",
+        _TILTED_FRAME),
+    Row("+ levelled frame", "the category model turned so that the instances' mean up is its up (the default)",
+        ()),
 )
 WORLDS = ("hard", "clean", "cad")
 

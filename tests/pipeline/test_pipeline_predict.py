@@ -118,18 +118,20 @@ def test_crop_fit_option_fixes_the_fit(cli, workspace, images, tmp_path):
     assert record["crop"]["fit"] == 0.66
 
 
+@pytest.mark.parametrize("kind", ["rotation", "yaw"])
 def test_align_writes_the_file_predict_reads_and_predict_then_returns_the_given_pose(cli, workspace, images,
-                                                                                      tmp_path):
+                                                                                      tmp_path, kind):
     """`pipeline align` composes A from the photo's prediction and the user's angles; predicting the same photo
-    with --alignment A gives those angles back (the aligned best hypothesis is the user's pose)."""
+    with --alignment A gives those angles back (the aligned best hypothesis is the user's pose) — with --kind
+    yaw the azimuth only, A a turn about up, the photo's own elevation and roll kept."""
     out = tmp_path / "A.json"
     result = cli("align", images[0], "--azimuth", "120", "--elevation", "15", "--theta", "-5",
-                 "--model", workspace / "artifacts" / "merge", "--out", out)
+                 "--model", workspace / "artifacts" / "merge", "--out", out, "--kind", kind)
     assert result.exit_code == 0, result.output
     record = json.loads(out.read_text())
     A = np.asarray(record["alignment"])
     np.testing.assert_allclose(A @ A.T, np.eye(3), atol=1e-9)
-    assert record["from"]["azimuth_deg"] == 120.0
+    assert record["from"]["azimuth_deg"] == 120.0 and record["from"]["kind"] == kind
     picture = cv2.imread(str(out.with_suffix(".png")))
     assert picture is not None and picture.shape == cv2.imread(str(images[0])).shape
     predicted = tmp_path / "pred"
@@ -137,8 +139,22 @@ def test_align_writes_the_file_predict_reads_and_predict_then_returns_the_given_
                  "--alignment", out, "--top-k", "1")
     assert result.exit_code == 0, result.output
     best = json.loads((predicted / f"{images[0].stem}_pose.json").read_text())["hypotheses"][0]
-    assert abs((best["azimuth_deg"] - 120.0 + 180.0) % 360.0 - 180.0) < 0.5
-    assert abs(best["elevation_deg"] - 15.0) < 0.5 and abs(best["theta_deg"] + 5.0) < 0.5
+    if kind == "rotation":
+        assert abs((best["azimuth_deg"] - 120.0 + 180.0) % 360.0 - 180.0) < 0.5
+        assert abs(best["elevation_deg"] - 15.0) < 0.5 and abs(best["theta_deg"] + 5.0) < 0.5
+        return
+    # the turn about up nearest the whole rotation: the azimuth close to the user's, not exact when the photo's
+    # prediction is tilted
+    assert abs((best["azimuth_deg"] - 120.0 + 180.0) % 360.0 - 180.0) < 3.0
+    np.testing.assert_allclose(A[2], [0, 0, 1], atol=1e-12)
+    from meshpose.geometry.pose import rotmat_to_pascal_pose
+
+    learned = np.reshape(record["from"]["learned_rotation"], (3, 3))
+    _, elevation, theta = np.degrees(rotmat_to_pascal_pose(learned))
+    assert abs(best["elevation_deg"] - elevation) < 0.5 and abs(best["theta_deg"] - theta) < 0.5
+    result = cli("align", images[0], "--azimuth", "120", "--elevation", "15", "--model",
+                 workspace / "artifacts" / "merge", "--out", out, "--kind", "tilt")
+    assert result.exit_code == 2 and "--kind" in result.output
 
 
 def test_export_estimator_cli_writes_a_folder_predict_runs(cli, workspace, images, tmp_path):

@@ -100,7 +100,16 @@ def test_evaluate_reports_both_protocols_with_consistent_numbers(chain):
     assert by["zero_annotation"].acc30 == pytest.approx(np.mean([p.error_deg < 30 for p in best]))
     assert by["zero_annotation"].median_deg == pytest.approx(np.median([p.error_deg for p in best]))
     aligner = [p for p in preds if p.aligner and p.rank == 0 and p.protocol == "zero_annotation"]
-    assert len(aligner) == 1 and aligner[0].error_deg < 1e-3  # the aligner is exact by construction
+    assert len(aligner) == 1
+    # evaluate.alignment=yaw: the aligner's own prediction, aligned, differs from its truth by no turn about up
+    from meshpose.geometry.so3 import nearest_turn_about_up
+    from schemas.prepare import GtPoseRow
+
+    truth = {r.image_id: np.reshape(r.rotation, (3, 3))
+             for r in read_rows(ws.stage_dir("prepare") / "hidden" / "gt_poses.parquet", GtPoseRow)}
+    residual = np.reshape(aligner[0].rotation, (3, 3)).T @ truth[aligner[0].image_id]
+    np.testing.assert_allclose(nearest_turn_about_up(residual), np.eye(3), atol=1e-6)
+    assert metrics.alignment == "yaw"
     assert (ws.root / "artifacts" / "plots" / "errors.csv").exists()
     assert (ws.stage_dir("evaluate") / "errors.png").exists()
 
@@ -169,8 +178,9 @@ def test_a_flattened_proxy_and_twin_negatives_reach_every_model_and_the_evaluati
         stage.run(params, copy)
     radius = params["train"]["icosphere_radius"]
     for mesh in ("train/meshes.npz", "merge/category_mesh.npz", "upper_bound/category_mesh.npz"):
-        vertices = np.load(copy.root / "artifacts" / mesh)["vertices"]
-        np.testing.assert_allclose(np.abs(vertices).max(0), [radius, radius, 0.5 * radius], rtol=1e-3, err_msg=mesh)
+        vertices = np.load(copy.root / "artifacts" / mesh)["vertices"]   # merge's is levelled: norms, not axes
+        norms = np.linalg.norm(vertices, axis=1)
+        np.testing.assert_allclose([norms.max(), norms.min()], [radius, 0.5 * radius], rtol=1e-3, err_msg=mesh)
     metrics = json.loads((copy.root / "artifacts" / "metrics.json").read_text())
     assert {"zero_annotation", "upper_bound"} <= set(metrics)
 
@@ -197,8 +207,8 @@ def test_the_orbit_view_grid_reaches_the_view_sets(chain, tmp_path):
 
 @pytest.fixture
 def plain_merge(chain, tmp_path):
-    """A copy of the chain's workspace with merge run again plainly (no hulls, no fine-tune): (the copy, merge's
-    counts, its alignment rows by mesh index, in the file's order)."""
+    """A copy of the chain's workspace with merge run again plainly (no hulls, no fine-tune, no levelling): (the
+    copy, merge's counts, its alignment rows by mesh index, in the file's order)."""
     import shutil
 
     from pipeline.params import resolve_params
@@ -208,7 +218,7 @@ def plain_merge(chain, tmp_path):
     ws, _, _ = chain
     copy = Workspace(tmp_path / "ws")
     shutil.copytree(ws.root / "artifacts", copy.root / "artifacts")
-    plain = merge.run(resolve_params("smoke", ["merge.finetune_epochs=0"]), copy)
+    plain = merge.run(resolve_params("smoke", ["merge.finetune_epochs=0", "merge.level_frame=false"]), copy)
     rows = {r.mesh_index: r for r in read_rows(copy.stage_dir("merge") / "alignments.parquet", AlignmentRow)}
     return copy, plain.counts, rows
 
@@ -247,7 +257,7 @@ def test_hull_alignment_turns_and_refines_the_alignments_it_picks_and_averages_t
     monkeypatch.setattr(hull_alignment, "hull_flip_labels", pick)
     monkeypatch.setattr(hull_alignment, "registered_rotations", register)
     params = resolve_params("smoke", ["merge.finetune_epochs=0", f"merge.hull_alignment={mode}",
-                                      "merge.hull_min_asymmetry=0"])      # the gate is tested below
+                                      "merge.hull_min_asymmetry=0", "merge.level_frame=false"])  # gate: below
     counts = merge.run(params, copy).counts
     after = {r.mesh_index: r for r in read_rows(copy.stage_dir("merge") / "alignments.parquet", AlignmentRow)}
     assert seen["anchor"] == anchor and counts["hull_flipped"] == 1
@@ -286,7 +296,7 @@ def test_hull_alignment_keeps_the_features_alignments_when_the_hulls_cannot_tell
     runs = {}
     for gate in (0.0, 1.0):                                     # 1.0: above any margin, (turned − as is)/(sum) < 1
         params = resolve_params("smoke", ["merge.finetune_epochs=0", "merge.hull_alignment=flips",
-                                          f"merge.hull_min_asymmetry={gate}"])
+                                          f"merge.hull_min_asymmetry={gate}", "merge.level_frame=false"])
         counts = merge.run(params, copy).counts
         runs[gate] = (counts, read_rows(copy.stage_dir("merge") / "alignments.parquet", AlignmentRow))
     merged = [r.merged for r in before]
@@ -341,3 +351,32 @@ def test_the_upper_bounds_hulls_posed_at_the_true_poses_cover_the_test_masks(cha
         right.append(a[0]), turned.append(a[1]), tilted.append(a[2])
     assert np.mean(right) > 0.7
     assert np.mean(right) > np.mean(turned) + 0.02 and np.mean(right) > np.mean(tilted) + 0.1
+
+
+def test_level_frame_turns_the_finished_model_rigidly_by_the_levelling(plain_merge):
+    """merge.level_frame: the finished model is turned by L, the levelling of the merge's own alignments: every
+    alignment becomes L·R, the vertices and the hulls L·X, and each feature stays on its vertex; off, nothing
+    moves (the plain merge's manifest has no levelling)."""
+    from meshpose.model.merge import levelling_rotation
+    from pipeline.params import resolve_params
+    from schemas.merge import read_category_hull
+    from stages import merge
+
+    copy, plain_counts, before = plain_merge
+    R = np.stack([np.reshape(before[i].rotation, (3, 3)) for i in sorted(before)])
+    merged = np.array([before[i].merged for i in sorted(before)])
+    mesh_before = read_npz(copy.stage_dir("merge") / "category_mesh.npz", CATEGORY_MESH_NPZ)
+    hulls_before = read_category_hull(copy.stage_dir("merge") / "category_hull.npz")
+    assert "levelled_x10deg" not in plain_counts
+    counts = merge.run(resolve_params("smoke", ["merge.finetune_epochs=0", "merge.level_frame=true"]), copy).counts
+    L = levelling_rotation(R, merged)
+    assert counts["levelled_x10deg"] == round(10 * np.degrees(np.arccos(L[2, 2]))) > 0
+    after = {r.mesh_index: r for r in read_rows(copy.stage_dir("merge") / "alignments.parquet", AlignmentRow)}
+    for i, row in after.items():
+        np.testing.assert_allclose(np.reshape(row.rotation, (3, 3)), L @ R[i], atol=1e-12)
+    mesh = read_npz(copy.stage_dir("merge") / "category_mesh.npz", CATEGORY_MESH_NPZ)
+    np.testing.assert_allclose(mesh["vertices"], mesh_before["vertices"] @ L.T, atol=1e-6)
+    np.testing.assert_array_equal(mesh["features"], mesh_before["features"])
+    np.testing.assert_array_equal(mesh["faces"], mesh_before["faces"])
+    for a, b in zip(hulls_before, read_category_hull(copy.stage_dir("merge") / "category_hull.npz"), strict=True):
+        np.testing.assert_allclose(b, a @ L.T, atol=1e-5)

@@ -259,3 +259,31 @@ def test_joint_flip_labelling_exact_and_spectral_agree():
     P = np.einsum("iad,jbd->iajb", states, states)
     np.testing.assert_array_equal(solve_flip_labels(P), truth)
     np.testing.assert_array_equal(solve_flip_labels(P, max_exhaustive=0), truth)
+
+
+def test_levelling_turns_the_instances_mean_up_onto_z_and_ignores_a_misaligned_one():
+    """Instance frames are upright up to a calibration error each, and the anchor's tilts the category frame
+    (X_anchor = T·X_true): the levelled frame's up is the merged instances' mean up, so the anchor's 12° falls to
+    its share of the mean (1/6 here: the others' errors cancel in pairs); an instance 90° off is left out."""
+    from meshpose.model.merge import levelling_rotation
+
+    T = Rotation.from_euler("x", 12.0, degrees=True).as_matrix()       # the anchor's calibration error
+    others = [(40.0, 6.0), (40.0, -6.0), (160.0, 4.0), (160.0, -4.0), (250.0, 0.0)]   # (azimuth, own error)
+    R = [np.eye(3)] + [T @ rot_z(np.radians(a)) @ Rotation.from_euler("x", e, degrees=True).as_matrix().T
+                       for a, e in others]
+    misaligned = Rotation.from_euler("x", 90.0, degrees=True).as_matrix()
+    R = np.stack(R + [misaligned])
+    merged = np.ones(len(R), bool)
+    L = levelling_rotation(R, merged)
+    kept_ups = (L @ R)[:-1, :, 2]
+    np.testing.assert_allclose(kept_ups.mean(0) / np.linalg.norm(kept_ups.mean(0)), [0, 0, 1], atol=1e-12)
+    tilt_deg = lambda v: np.degrees(np.arccos(np.clip(v[2] / np.linalg.norm(v), -1, 1)))  # noqa: E731
+    true_up = T @ np.array([0.0, 0.0, 1.0])
+    assert tilt_deg(true_up) == pytest.approx(12.0)
+    assert tilt_deg(L @ true_up) == pytest.approx(2.0, abs=0.3)
+    np.testing.assert_allclose(L, levelling_rotation(R[:-1], merged[:-1]), atol=1e-12)   # the 90° one left out
+    assert abs(Rotation.from_matrix(L).as_rotvec()[2]) < 1e-12        # a tilt about a horizontal axis
+    upright = np.stack([rot_z(np.radians(a)) for a in (0, 70, 200)])
+    np.testing.assert_allclose(levelling_rotation(upright, [True] * 3), np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(levelling_rotation(R, [False] * len(R)), np.eye(3))
+
