@@ -34,7 +34,8 @@ class AlignmentRow(BaseModel):
 
 
 CATEGORY_MESH_NPZ = NpzSpec("category neural mesh", {
-    "vertices": ArraySpec("float32", ("K", 3), "icosphere (or proxy) vertices in the category frame (merge.level_frame: turned by the levelling)"),
+    "vertices": ArraySpec("float32", ("K", 3), "icosphere (or proxy) vertices in the category frame "
+                                               "(merge.level_frame: turned by the levelling)"),
     "faces": ArraySpec("int64", ("F", 3), ""),
     "features": ArraySpec("float32", ("K", "D"), "unit-norm merged vertex features"),
     "clutter": ArraySpec("float32", (None, "D"), "background (clutter) features seen in training"),
