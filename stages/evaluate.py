@@ -64,7 +64,8 @@ class Config(StageConfig, SearchSettings):
         DEFAULT_ALIGNMENT_KIND,
         description="what the one annotated image fixes of the learned frame: 'rotation' = the whole rotation "
                     "A = R_predᵀ·R_true (the paper; the aligner's elevation and roll errors pass to every image), "
-                    "'yaw' = only its turn about up (the learned frame is upright, levelled by orbit calibration); "
+                    "'yaw' = only its turn about up (the learned frame is upright: orbit calibration, "
+                    "merge.level_frame); "
                     "also the upper bound's aligned diagnostics")
     max_images: int | None = Field(None, ge=1, description="evaluate only the first N test images")
     overlays: int = Field(6, ge=0, description="pose-overlay PNGs written for the first N test images")
