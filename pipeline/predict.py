@@ -209,34 +209,33 @@ def _predict(images: list[Path], model: Path, out: Path, top_k: int, box, alignm
         raise typer.Exit(1)
 
 
+def _run_evaluate_section(model_dir: Path) -> dict:
+    """The ``evaluate`` section of the workspace's params.yaml when the model folder sits in a workspace
+    (``<ws>/artifacts/<stage>``); else empty."""
+    from pipeline.params import PARAMS_FILE, load_params
+
+    params_file = Path(model_dir).resolve().parent.parent / PARAMS_FILE
+    return (load_params(params_file).get("evaluate") or {}) if params_file.is_file() else {}
+
+
 def search_settings_of(model_dir: Path):
     """The pose search a model's own run used: an exported estimator's recorded settings; the ``evaluate``
-    section of the workspace's params.yaml when the model folder sits in a workspace (``<ws>/artifacts/<stage>``);
-    else the defaults."""
+    section of the workspace's params.yaml when the model folder sits in a workspace; else the defaults."""
     from meshpose.inference.exported import exported_search_settings
     from meshpose.inference.predictor import SearchSettings
-    from pipeline.params import PARAMS_FILE, load_params
 
     exported = exported_search_settings(model_dir)
     if exported is not None:
         return SearchSettings.model_validate(exported)
-    params_file = Path(model_dir).resolve().parent.parent / PARAMS_FILE
-    if not params_file.is_file():
-        return SearchSettings()
-    return SearchSettings.from_section(load_params(params_file).get("evaluate"))
+    return SearchSettings.from_section(_run_evaluate_section(model_dir))
 
 
 def alignment_kind_of(model_dir: Path) -> str:
-    """The one-image alignment a model's run evaluated with: the ``evaluate.alignment`` of the workspace's
-    params.yaml when the model folder sits in a workspace (``<ws>/artifacts/<stage>``); else the default
-    (``meshpose.metrics.DEFAULT_ALIGNMENT_KIND``)."""
+    """The one-image alignment a model's run evaluated with: the workspace's ``evaluate.alignment`` when the model
+    folder sits in a workspace; else the default (``meshpose.metrics.DEFAULT_ALIGNMENT_KIND``)."""
     from meshpose.metrics import DEFAULT_ALIGNMENT_KIND
-    from pipeline.params import PARAMS_FILE, load_params
 
-    params_file = Path(model_dir).resolve().parent.parent / PARAMS_FILE
-    if not params_file.is_file():
-        return DEFAULT_ALIGNMENT_KIND
-    return str((load_params(params_file).get("evaluate") or {}).get("alignment", DEFAULT_ALIGNMENT_KIND))
+    return str(_run_evaluate_section(model_dir).get("alignment", DEFAULT_ALIGNMENT_KIND))
 
 
 def _mode(mode: str) -> Literal["fast", "reference"]:
