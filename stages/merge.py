@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from pydantic import Field
 
+from meshpose.geometry.pose import geodesic_distance
 from meshpose.inference.model import load_encoder, save_category_model
 from meshpose.model.hull_alignment import front_back_asymmetry, hull_aligned, hulls_tell_front_from_back
 from meshpose.model.merge import MergeSettings, category_from_alignments, levelling_rotation
@@ -106,8 +107,7 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
                                           features, encoder)
     level = levelling_rotation(rotations, merged.merged) if cfg.level_frame else np.eye(3)
     rotations = level @ rotations          # a rigid change of the category frame: the features stay on their vertices
-    vertices = (np.asarray(meshes.vertices, np.float64) @ level.T).astype(np.float32) if cfg.level_frame \
-        else meshes.vertices
+    vertices = (np.asarray(meshes.vertices, np.float64) @ level.T).astype(np.float32)   # the identity: exact
     category_hulls = [hulls[i] @ rotations[i].T for i in np.flatnonzero(merged.merged)]
     outputs = save_category_model(out, encoder, settings.model_copy(update={"frame": "learned"}), vertices,
                                   meshes.faces, features.numpy(), meshes.clutter, category_hulls)
@@ -128,7 +128,7 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     result.counts = {"instances": num, "merged": int(np.sum(merged.merged)), "anchor": anchor,
                      "hull_flipped": int(turned.sum()), "hulls_used": int(hulls_used)}
     if cfg.level_frame:
-        result.counts["levelled_x10deg"] = round(10 * float(np.degrees(np.arccos(np.clip(level[2, 2], -1, 1)))))
+        result.counts["levelled_x10deg"] = round(10 * float(np.degrees(geodesic_distance(level, np.eye(3)))))
     if np.isfinite(median_asymmetry):
         result.counts["hull_asymmetry_x1000"] = round(1000 * median_asymmetry)
     return finish_stage(ws, STAGE, {"base": base.model_dump(), STAGE: cfg.model_dump(),
