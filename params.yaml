@@ -142,6 +142,7 @@ evaluate:
   background_weight: 0.0
   reference_steps: 300
   silhouette_weight: 4.0
+  silhouette_refine_iterations: 4
   box_centre_shifts_px: [-6.0, -3.0, 0.0, 3.0, 6.0]
   protocols: [zero_annotation, upper_bound]
   crop: known

@@ -24,7 +24,7 @@ from meshpose.arrays import to_numpy
 from meshpose.geometry.proxy import proxy_normals
 
 __all__ = ["to_numpy", "take_rows", "no_grad_for", "camera_params", "clutter_similarity_map", "padded_similarity",
-           "GatherScorer"]
+           "GatherScorer", "feature_map_scorer"]
 
 
 def take_rows(values, index):
@@ -183,6 +183,16 @@ class GatherScorer:
         A = xp.concat([a_xy, a_z[:, None, :]], axis=1)
         g = xp.sum(xp.linalg.cross(P[:, :, :K], A, axis=1), axis=-1)               # Σ_k P_k × ∂val_k/∂P_k
         return scores, xp.reshape(g, (*lead, 3))
+
+
+def feature_map_scorer(feature_map, vertices, features, camera, clutter_features=None, background_weight: float = 1.0,
+                       normals=None) -> GatherScorer:
+    """The :class:`GatherScorer` of all ``vertices`` (K, 3) with ``features`` (K, d) against one (d, h, w) unit
+    feature map (numpy or torch; the scorer works in its library), the clutter term as :func:`padded_similarity`."""
+    xp = array_namespace(feature_map)
+    F = xp.asarray(feature_map, dtype=xp.float32)
+    flat = padded_similarity(F, features, clutter_features, background_weight)
+    return GatherScorer(flat, (int(F.shape[1]), int(F.shape[2])), vertices, camera, normals)
 
 
 def camera_params(camera) -> tuple[int, float, float]:

@@ -40,6 +40,7 @@ from meshpose.inference.exported import (
     is_exported_folder,
     load_exported_model,
 )
+from meshpose.inference.gather import feature_map_scorer, no_grad_for
 from meshpose.inference.locate import (
     CROP_FIT,
     FIT_SEARCH,
@@ -51,7 +52,7 @@ from meshpose.inference.locate import (
     locate_object,
 )
 from meshpose.inference.search import PoseHypothesis
-from meshpose.inference.silhouette import rescored_by_silhouette
+from meshpose.inference.silhouette import refined_by_silhouette, rescored_by_silhouette
 from schemas.io import ArtifactError
 from schemas.model import is_model_folder
 
@@ -113,6 +114,13 @@ class SearchSettings(BaseModel):
                                "of the model's carved hulls, posed by it, with the object's mask "
                                "(meshpose.inference.silhouette; a model without category_hull.npz, or an image "
                                "without a mask, is searched without it); 0 = off, the paper's score")
+    silhouette_refine_iterations: int = Field(
+        4, ge=0, description="crops at the object's own centre and scale (evaluate's known crops, estimate_crops): "
+                             "iterations of the pattern search that moves each top-k hypothesis, after the silhouette "
+                             "rescoring, on the features' score + silhouette_weight · the silhouette term "
+                             "(meshpose.inference.silhouette.refined_by_silhouette; chosen on the validation split, "
+                             "BENCHMARKS.md 'a silhouette refinement'); box crops (a box or a segmentation: "
+                             "pipeline predict, evaluate.crop=segment) are not refined, they lost with it; 0 = off")
     box_centre_shifts_px: tuple[float, ...] = Field(
         (-6.0, -3.0, 0.0, 3.0, 6.0),
         description="fast mode, box crops (a given box or a segmentation, not the annotation's camera): after the "
@@ -356,11 +364,13 @@ class PoseEstimator:
     def _best_crop(self, rgb: np.ndarray, box_px: Box, mask: np.ndarray | None,
                    tries: list[tuple[float, tuple[float, float]]], top_k: int):
         """Of the crops of ``box_px`` made with each (fit, centre shift in crop pixels) of ``tries``, the one whose
-        best hypothesis scores highest: (its fit, its original → crop transform, its hypotheses)."""
+        best hypothesis scores highest: (its fit, its original → crop transform, its hypotheses). The silhouette
+        refinement is left out: a box crop's centre and scale are guesses, and the hulls' outline fitted to a mask
+        a few pixels off tilts the pose (BENCHMARKS.md, "a silhouette refinement": box crops lose with it)."""
         candidates = [crop_object(rgb, box_px, self.camera, fit, shift) for fit, shift in tries]
         crop_masks = None if mask is None else \
             np.stack([warp_mask(mask, transform, self.camera.image_size) for _, transform in candidates])
-        per_crop = self.estimate_crops(np.stack([crop for crop, _ in candidates]), top_k, crop_masks)
+        per_crop = self.estimate_crops(np.stack([crop for crop, _ in candidates]), top_k, crop_masks, refine=False)
         best = max(range(len(per_crop)), key=lambda i: per_crop[i][0].score if per_crop[i] else -np.inf)
         return tries[best][0], candidates[best][1], per_crop[best]
 
@@ -386,27 +396,41 @@ class PoseEstimator:
         A = check_rotation(alignment_from_one(best.rotation, R_true, kind or DEFAULT_ALIGNMENT_KIND))
         return Alignment(A, pred, aligned(best, A))
 
-    def estimate_crops(self, crops: np.ndarray, top_k: int | None = None, masks=None) -> list[list[PoseHypothesis]]:
+    def estimate_crops(self, crops: np.ndarray, top_k: int | None = None, masks=None, refine: bool = True
+                       ) -> list[list[PoseHypothesis]]:
         """Hypotheses (the model's frame, best first) for (N, S, S, 3) uint8 crops already in the virtual camera;
         ``top_k`` defaults to the search settings'. masks: optional N (S, S) bool object masks in the crops (None
-        entries allowed) for the silhouette term."""
+        entries allowed) for the silhouette term; refine: as :meth:`estimate_maps`."""
         top_k = self.search.top_k if top_k is None else int(top_k)
         crops = np.asarray(crops)
         S = self.camera.image_size
         if crops.ndim != 4 or crops.shape[1:] != (S, S, 3):
             raise ValueError(f"crops must be (N, {S}, {S}, 3) uint8, got {crops.shape}")
-        return self.estimate_maps(self.model.feature_maps(crops), top_k, masks)
+        return self.estimate_maps(self.model.feature_maps(crops), top_k, masks, refine)
 
-    def estimate_maps(self, maps, top_k: int | None = None, masks=None) -> list[list[PoseHypothesis]]:
+    def estimate_maps(self, maps, top_k: int | None = None, masks=None, refine: bool = True
+                      ) -> list[list[PoseHypothesis]]:
         """Hypotheses (best first) for (N, d, h, w) feature maps the encoder already computed (torch or numpy);
-        masks: as :meth:`estimate_crops`."""
+        masks: as :meth:`estimate_crops`; ``refine=False`` leaves out the silhouette refinement
+        (``silhouette_refine_iterations``)."""
         top_k = self.search.top_k if top_k is None else int(top_k)
         masks = [None] * len(maps) if masks is None else list(masks)
         if len(masks) != len(maps):
             raise ValueError(f"{len(masks)} masks for {len(maps)} images")
-        return [rescored_by_silhouette(sorted(self._search(fmap, top_k), key=lambda h: -h.score), self.model.hulls,
-                                       mask, self.camera, self.search.silhouette_weight)
+        return [self._refined(rescored_by_silhouette(sorted(self._search(fmap, top_k), key=lambda h: -h.score),
+                                                     self.model.hulls, mask, self.camera,
+                                                     self.search.silhouette_weight), fmap, mask if refine else None)
                 for fmap, mask in zip(maps, masks, strict=True)]
+
+    def _refined(self, hypotheses: list[PoseHypothesis], fmap, mask) -> list[PoseHypothesis]:
+        """The rescored hypotheses moved by :func:`refined_by_silhouette` (when ``silhouette_refine_iterations``)."""
+        if self.search.silhouette_refine_iterations <= 0 or mask is None:
+            return hypotheses
+        with no_grad_for(fmap):
+            scorer = feature_map_scorer(fmap, self.model.vertices, self.features, self.camera, self.search_clutter,
+                                        self.search.background_weight)
+            return refined_by_silhouette(hypotheses, scorer, self.model.hulls, mask, self.camera,
+                                         self.search.silhouette_weight, self.search.silhouette_refine_iterations)
 
     @property
     def search_clutter(self) -> np.ndarray | None:

@@ -22,14 +22,14 @@ from scipy.ndimage import maximum_filter
 
 from meshpose.geometry.pose import geodesic_distance, pascal_pose_to_rotmat, rotmat_to_pascal_pose
 from meshpose.geometry.proxy import proxy_normals
-from meshpose.inference.gather import GatherScorer, no_grad_for, padded_similarity, take_rows, to_numpy
+from meshpose.inference.gather import GatherScorer, feature_map_scorer, no_grad_for, take_rows, to_numpy
 from meshpose.inference.refine import gradient_refine
 
 if TYPE_CHECKING:
     from meshpose.inference.grid import PoseGrid
 
 __all__ = ["SearchTables", "farthest_point_subset", "select_distinct_poses", "PoseHypothesis", "estimate_pose",
-           "axis_step_deg", "COARSE_STEP_DEG", "COARSE_VERTICES"]
+           "distinct_hypotheses", "axis_step_deg", "COARSE_STEP_DEG", "COARSE_VERTICES"]
 
 
 def axis_step_deg(axis: np.ndarray) -> float:
@@ -238,14 +238,13 @@ def estimate_pose(feature_map, vertices, features, camera, grid: PoseGrid, top_k
         list of :class:`PoseHypothesis`, sorted by score (descending), at most ``top_k``.
     """
     with no_grad_for(feature_map):
-        xp = array_namespace(feature_map)
-        F = xp.asarray(feature_map, dtype=xp.float32)
-        h, w = int(F.shape[1]), int(F.shape[2])
-        flat = xp.reshape(padded_similarity(F, features, clutter_features, background_weight), (-1,))
-        tables = grid.search_tables(vertices, (h, w), device(F) if is_torch_array(F) else "numpy", coarse_step_deg,
-                                    coarse_vertices)
+        h, w = int(feature_map.shape[1]), int(feature_map.shape[2])
+        tables = grid.search_tables(vertices, (h, w), device(feature_map) if is_torch_array(feature_map) else "numpy",
+                                    coarse_step_deg, coarse_vertices)
+        scorer = feature_map_scorer(feature_map, tables.vertices, features, camera, clutter_features,
+                                    background_weight, tables.normals)
+        flat = scorer.flat
         coarse = tables.coarse_scores(flat)
-        scorer = GatherScorer(flat, (h, w), tables.vertices, camera, tables.normals)
         coarse_scorer = GatherScorer(flat, (h, w), tables.vertices, camera, tables.normals,
                                       tables.coarse_vertex_index)
         batch = n_starts or 2 * top_k
@@ -270,7 +269,7 @@ def estimate_pose(feature_map, vertices, features, camera, grid: PoseGrid, top_k
             else:
                 best_index, refined = _best_neighbours(scorer, grid, tables, todo)
                 angles, refined = grid.angles[best_index], to_numpy(refined)
-            kept = _distinct(kept + _hypotheses(angles, refined), thr)[:top_k]
+            kept = distinct_hypotheses(kept + _hypotheses(angles, refined), thr)[:top_k]
             if len(kept) == top_k:
                 break
         if len(kept) < top_k:
@@ -281,7 +280,7 @@ def estimate_pose(feature_map, vertices, features, camera, grid: PoseGrid, top_k
                              and all(geodesic_distance(hyp.rotation, grid.rotations[i]) >= thr for hyp in kept)])
             if len(todo):
                 best_index, refined = _best_neighbours(scorer, grid, tables, todo[:top_k - len(kept)])
-                kept = _distinct(kept + _hypotheses(grid.angles[best_index], to_numpy(refined)), thr)[:top_k]
+                kept = distinct_hypotheses(kept + _hypotheses(grid.angles[best_index], to_numpy(refined)), thr)[:top_k]
     return kept
 
 
@@ -293,7 +292,7 @@ def _hypotheses(angles: np.ndarray, scores) -> list[PoseHypothesis]:
                            float(scores[n])) for n in range(len(angles))]
 
 
-def _distinct(hyps: list[PoseHypothesis], thr: float) -> list[PoseHypothesis]:
+def distinct_hypotheses(hyps: list[PoseHypothesis], thr: float) -> list[PoseHypothesis]:
     """Best first, dropping any hypothesis within ``thr`` radians of a better one."""
     out: list[PoseHypothesis] = []
     for hyp in sorted(hyps, key=lambda h: -h.score):

@@ -13,21 +13,33 @@ centres: coarse cells make its splat solid, and forgive the hulls' differences f
 the top-k are rescored, so the term reorders hypotheses the features already found; it adds no new ones (their
 half-turn twins were tried and lost: a twin's silhouette is the mirror image, which often fits a side view as
 well). Numpy only, so the exported estimator runs the same code.
+
+:func:`refined_by_silhouette` then moves each rescored hypothesis by a pattern search on the same sum, features'
+score + ``weight`` · agreement: the search's gradient refinement climbs the features alone, which put a right
+pose's hill 10–30° from the truth, where the hulls' outline against the mask still pulls.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 
 import cv2
 import numpy as np
 
-from meshpose.geometry.pose import project_points
+from meshpose.arrays import to_numpy
+from meshpose.geometry.pose import rotmat_to_pascal_pose
+from meshpose.inference.refine import exp_so3
+from meshpose.inference.search import distinct_hypotheses
 
-__all__ = ["DEFAULT_CELLS", "mask_cells", "hull_silhouettes", "silhouette_agreement", "rescored_by_silhouette"]
+__all__ = ["DEFAULT_CELLS", "mask_cells", "hull_silhouettes", "silhouette_agreement", "rescored_by_silhouette",
+           "refined_by_silhouette"]
 
 DEFAULT_CELLS = 48  # the grid side the weight was chosen at (BENCHMARKS.md, "a silhouette term")
+# the pattern search's directions: ± each camera axis as a rotation vector (the 26 of the cube scored no better on
+# validation at 4.7 × the cost: BENCHMARKS.md, "a silhouette refinement")
+_DIRECTIONS = np.concatenate([np.eye(3), -np.eye(3)])
 
 
 def mask_cells(mask: np.ndarray, cells: int = DEFAULT_CELLS) -> np.ndarray:
@@ -45,35 +57,45 @@ def hull_silhouettes(points: np.ndarray, rotations: np.ndarray, camera, cells: i
     Returns:
         (n, cells, cells) bool.
     """
+    return _silhouettes([points], rotations, camera, cells)[:, 0].reshape(-1, cells, cells)
+
+
+def _silhouettes(hulls: Sequence[np.ndarray], rotations: np.ndarray, camera, cells: int) -> np.ndarray:
+    """(n, H, cells²) bool: the cells each of the H hulls' points fall in, per pose.
+
+    All hulls' points are projected in one float32 product with every rotation stacked, (P, 3)·(3, 3n): hull by
+    hull through ``project_points``' einsum it took 4.8 × as long (0.67 against 0.14 s for 78 poses of 12 hulls of
+    about 4,600 points, one core). The same pinhole as ``meshpose.geometry.pose.project_points``."""
     R = np.asarray(rotations, np.float64).reshape(-1, 3, 3)
-    S = float(camera.image_size)
-    t = np.zeros((len(R), 3))
-    t[:, 2] = -float(camera.distance)
-    uv, _ = project_points(np.broadcast_to(np.asarray(points, np.float64), (len(R), len(points), 3)), R, t,
-                           float(camera.focal_px), (S / 2.0, S / 2.0))
-    cell = np.floor(uv * (cells / S)).astype(np.int64)
-    inside = ((cell >= 0) & (cell < cells)).all(-1)
-    out = np.zeros((len(R), cells * cells), bool)
-    pose = np.broadcast_to(np.arange(len(R))[:, None], inside.shape)
-    out[pose[inside], cell[..., 1][inside] * cells + cell[..., 0][inside]] = True
-    return out.reshape(len(R), cells, cells)
+    n, H = len(R), len(hulls)
+    points = np.concatenate([np.asarray(h, np.float32).reshape(-1, 3) for h in hulls])
+    owner = np.repeat(np.arange(H), [len(h) for h in hulls])
+    S, focal, distance = float(camera.image_size), float(camera.focal_px), float(camera.distance)
+    cam = (points @ R.reshape(3 * n, 3).T.astype(np.float32)).reshape(len(points), n, 3)   # (P, n, 3): R·X
+    depth = distance - cam[..., 2]
+    scale = np.float32(focal * cells / S) / depth
+    cu = np.floor(cam[..., 0] * scale + np.float32(cells / 2.0)).astype(np.int64)
+    cv = np.floor(-cam[..., 1] * scale + np.float32(cells / 2.0)).astype(np.int64)
+    inside = (cu >= 0) & (cu < cells) & (cv >= 0) & (cv < cells) & (depth > 0)
+    flat = ((np.arange(n)[None, :] * H + owner[:, None]) * cells + cv) * cells + cu
+    out = np.zeros(n * H * cells * cells, bool)
+    out[flat[inside]] = True
+    return out.reshape(n, H, cells * cells)
 
 
 def silhouette_agreement(hulls: Sequence[np.ndarray], rotations: np.ndarray, mask: np.ndarray, camera,
                          cells: int = DEFAULT_CELLS) -> np.ndarray:
     """(n,) float64 in [0, 1]: for each pose, the mean over ``hulls`` (H arrays (P_i, 3)) of the IoU between the
     hull's silhouette and ``mask`` (S, S) bool, on the coarse grid. 0 for no hulls."""
-    target = mask_cells(mask, cells)
     R = np.asarray(rotations, np.float64).reshape(-1, 3, 3)
-    ious = []
-    for points in hulls:
-        if len(points) == 0:
-            continue
-        sil = hull_silhouettes(points, R, camera, cells)
-        inter = (sil & target).sum((1, 2))
-        union = (sil | target).sum((1, 2))
-        ious.append(inter / np.maximum(union, 1))
-    return np.mean(ious, axis=0) if ious else np.zeros(len(R))
+    hulls = [h for h in hulls if len(h)]
+    if not hulls:
+        return np.zeros(len(R))
+    target = mask_cells(mask, cells).reshape(-1)
+    sil = _silhouettes(hulls, R, camera, cells)                                         # (n, H, cells²)
+    inter = (sil & target).sum(-1)
+    union = (sil | target).sum(-1)
+    return (inter / np.maximum(union, 1)).mean(1)
 
 
 def rescored_by_silhouette(hypotheses: list, hulls: Sequence[np.ndarray] | None, mask: np.ndarray | None, camera,
@@ -86,3 +108,47 @@ def rescored_by_silhouette(hypotheses: list, hulls: Sequence[np.ndarray] | None,
     agreement = silhouette_agreement(hulls, np.stack([h.rotation for h in hypotheses]), mask, camera, cells)
     rescored = [replace(h, score=float(h.score + weight * a)) for h, a in zip(hypotheses, agreement, strict=True)]
     return sorted(rescored, key=lambda h: -h.score)
+
+
+def refined_by_silhouette(hypotheses: list, feature_score: Callable[[np.ndarray], np.ndarray],
+                          hulls: Sequence[np.ndarray] | None, mask: np.ndarray | None, camera, weight: float,
+                          iterations: int, step_deg: float = 5.0, min_step_deg: float = 1.25,
+                          min_separation_deg: float = 10.0, cells: int = DEFAULT_CELLS) -> list:
+    """The hypotheses (PoseHypothesis, the model's frame), each moved by a pattern search on
+    ``feature_score(R) + weight · agreement(R)``, with that sum as their score, best first; one that ends within
+    ``min_separation_deg`` of a better one is dropped (as the search keeps its hypotheses distinct).
+
+    Each iteration scores, for every hypothesis at once, its 6 neighbours ``exp(±δ·e_i)·R`` (turns by δ =
+    ``step_deg`` about each camera axis): a hypothesis moves to its best neighbour when that raises the sum, else
+    its δ halves; it stops below ``min_step_deg``, all after ``iterations`` iterations.
+
+    feature_score: (n, 3, 3) rotations → (n,) the features' score (the search's gather score; numpy or torch out).
+    Unchanged when ``iterations`` or ``weight`` is 0, or when :func:`rescored_by_silhouette` would be."""
+    if iterations <= 0 or weight <= 0 or not hulls or mask is None or not np.any(mask) or not hypotheses:
+        return hypotheses
+    def total(R: np.ndarray) -> np.ndarray:
+        flat = R.reshape(-1, 3, 3)
+        return np.asarray(to_numpy(feature_score(flat)), np.float64).reshape(-1) + \
+            weight * silhouette_agreement(hulls, flat, mask, camera, cells)
+
+    R = np.stack([np.asarray(h.rotation, np.float64) for h in hypotheses])
+    best = total(R)
+    step = np.full(len(R), math.radians(step_deg))
+    for _ in range(iterations):
+        run = np.flatnonzero(step >= math.radians(min_step_deg))
+        if len(run) == 0:
+            break
+        candidates = exp_so3(step[run, None, None] * _DIRECTIONS[None]) @ R[run][:, None]    # (m, 6, 3, 3)
+        scores = total(candidates).reshape(len(run), len(_DIRECTIONS))
+        pick = scores.argmax(1)
+        top = scores[np.arange(len(run)), pick]
+        moved = top > best[run]
+        R[run[moved]] = candidates[np.flatnonzero(moved), pick[moved]]
+        best[run[moved]] = top[moved]
+        step[run[~moved]] /= 2.0
+    refined = []
+    for h, rotation, score in zip(hypotheses, R, best, strict=True):
+        a, e, t = rotmat_to_pascal_pose(rotation)
+        refined.append(replace(h, rotation=rotation, azimuth=float(a), elevation=float(e), theta=float(t),
+                               score=float(score)))
+    return distinct_hypotheses(refined, math.radians(min_separation_deg))

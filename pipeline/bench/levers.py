@@ -38,7 +38,8 @@ class Row:
 
 
 # each row switches one lever on over the row before; the last row is the default preset
-_TILTED_FRAME = ("merge.level_frame=false",)
+_UNREFINED = ("evaluate.silhouette_refine_iterations=0",)
+_TILTED_FRAME = ("merge.level_frame=false", *_UNREFINED)
 _FULL_ALIGNMENT = ("evaluate.alignment=rotation", *_TILTED_FRAME)
 _SHADOW_KEPT = ("segment.remove_shadow=false", *_FULL_ALIGNMENT)
 _NO_SILHOUETTE = ("evaluate.silhouette_weight=0", *_SHADOW_KEPT)
@@ -58,8 +59,9 @@ ROWS: tuple[Row, ...] = (
     Row("+ shadow-free masks", "segment's masks without the photos' ground shadow", _FULL_ALIGNMENT),
     Row("+ alignment about up", "the one annotated image fixes only the learned frame's turn about up",
         _TILTED_FRAME),
-    Row("+ levelled frame", "the category model turned so that the instances' mean up is its up (the default)",
-        ()),
+    Row("+ levelled frame", "the category model turned so that the instances' mean up is its up", _UNREFINED),
+    Row("+ silhouette refinement", "each rescored hypothesis moved by a pattern search on the features' score + "
+                                   "the silhouette term (the default)", ()),
 )
 WORLDS = ("hard", "clean", "cad")
 

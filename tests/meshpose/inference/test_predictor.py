@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from meshpose.backends.crop import warp_mask
+from meshpose.backends.crop import warp_mask, warp_to_canvas
 from meshpose.geometry.pose import geodesic_distance, pascal_pose_to_rotmat, project_points
 from meshpose.imageio import ImageReadError
 from meshpose.inference.grid import PoseGrid
@@ -94,7 +94,8 @@ def test_the_silhouette_term_needs_the_models_hulls_and_a_mask(estimator, worksp
 
     assert estimator.model.hulls is not None and estimator.search.silhouette_weight > 0
     image = cv2.cvtColor(cv2.imread(str(workspace / test_rows[2].path)), cv2.COLOR_BGR2RGB)
-    one_crop = estimator.search.model_copy(update={"box_centre_shifts_px": ()})  # and crop_fit: one crop for all
+    one_crop = estimator.search.model_copy(update={"box_centre_shifts_px": (),  # and crop_fit: one crop for all
+                                                   "silhouette_refine_iterations": 0})
     on = PoseEstimator(estimator.model, one_crop, estimator.grid, crop_fit=0.74)
     off = PoseEstimator(estimator.model, one_crop.model_copy(update={"silhouette_weight": 0.0}), estimator.grid,
                         crop_fit=0.74)
@@ -109,6 +110,31 @@ def test_the_silhouette_term_needs_the_models_hulls_and_a_mask(estimator, worksp
         gain = silhouette_agreement(estimator.model.hulls, h.rotation, crop_mask, estimator.camera)[0]
         assert gain > 0.3
         assert h.score == pytest.approx(twin.score + estimator.search.silhouette_weight * gain)
+
+
+def test_the_silhouette_refinement_moves_given_crops_and_leaves_box_crops_alone(workspace, test_rows):
+    """estimate_crops (crops at the object's own centre and scale, evaluate's known crops) refines: the best score
+    never drops and the pose moves; estimate with a box or a segmentation (its fit and centre searches) does
+    not, so it gives the same hypotheses with the refinement on or off."""
+    from meshpose.inference.predictor import SearchSettings
+
+    search = SearchSettings(box_centre_shifts_px=(-3.0, 0.0, 3.0), refine_steps=5, silhouette_refine_iterations=3)
+    on = PoseEstimator.load(workspace, search, grid=COARSE, crop_fit=(0.7, 0.8))
+    off = PoseEstimator(on.model, search.model_copy(update={"silhouette_refine_iterations": 0}), on.grid,
+                        crop_fit=(0.7, 0.8))
+    image = cv2.cvtColor(cv2.imread(str(workspace / test_rows[1].path)), cv2.COLOR_BGR2RGB)
+    boxed_on, boxed_off = on.estimate(image, top_k=2), off.estimate(image, top_k=2)
+    assert boxed_on.crop.mask is not None and boxed_on.crop.transform == boxed_off.crop.transform
+    for a, b in zip(boxed_on.hypotheses, boxed_off.hypotheses, strict=True):
+        np.testing.assert_array_equal(a.rotation, b.rotation)
+        assert a.score == b.score
+    S = on.camera.image_size
+    crop = warp_to_canvas(image, boxed_off.crop.transform, S)[None]
+    mask = [warp_mask(boxed_off.crop.mask, boxed_off.crop.transform, S)]
+    refined, unrefined = on.estimate_crops(crop, 2, mask)[0], off.estimate_crops(crop, 2, mask)[0]
+    assert refined[0].score >= unrefined[0].score - 1e-9
+    assert geodesic_distance(refined[0].rotation, unrefined[0].rotation) > 0
+    assert on.estimate_crops(crop, 2, mask, refine=False)[0][0].score == unrefined[0].score
 
 
 def test_alignment_maps_hypotheses_to_the_object_frame(workspace, estimator, test_rows):
@@ -151,8 +177,8 @@ def test_fit_search_keeps_the_crop_whose_best_hypothesis_scores_highest(estimato
     real = PoseEstimator.estimate_crops
     seen = []
 
-    def rescored(self, crops, top_k=3, masks=None):
-        out = real(self, crops, top_k, masks)
+    def rescored(self, crops, top_k=3, masks=None, refine=True):
+        out = real(self, crops, top_k, masks, refine)
         seen.append(len(crops))
         if len(seen) > 1 and len(crops) != len(self.crop_fits):  # the centre search after the fit search
             return out
@@ -186,8 +212,8 @@ def test_centre_shifts_keep_the_shifted_crop_only_when_it_scores_higher(workspac
     real = PoseEstimator.estimate_crops
     calls = []
 
-    def rescored(self, crops, top_k=3, masks=None):
-        out = real(self, crops, top_k, masks)
+    def rescored(self, crops, top_k=3, masks=None, refine=True):
+        out = real(self, crops, top_k, masks, refine)
         calls.append(len(crops))
         # the second fit by 10, then the favoured shift by 20 (it beats the unshifted crop whatever the model says)
         boost, by = [(1, 10.0), (favour, 20.0)][len(calls) - 1]

@@ -1,17 +1,21 @@
 """The search's silhouette term: a car's hull carved from its exact views covers each view's mask best at the view's
-own pose; the splat is the projection, cell by cell; the rescoring adds weight × agreement and reorders, and leaves
-the hypotheses alone without weight, hulls or mask; the mask warp follows the crop transform."""
+own pose; the splat is the projection, cell by cell, for one hull or several at once; the rescoring adds weight ×
+agreement and reorders, and leaves the hypotheses alone without weight, hulls or mask; the refinement climbs the
+same sum back to a view's pose from 10° away, never lowers it, and is off with the rescoring; the mask warp
+follows the crop transform."""
 
 import numpy as np
 import pytest
 
 from meshpose.backends.crop import CropTransform, centred_crop, centred_transform, warp_mask
-from meshpose.geometry.pose import project_points, rot_x
+from meshpose.geometry.pose import geodesic_distance, pascal_pose_to_rotmat, project_points, rot_x
 from meshpose.geometry.views import paper_view_grid_deg
+from meshpose.inference.refine import exp_so3
 from meshpose.inference.search import PoseHypothesis
 from meshpose.inference.silhouette import (
     hull_silhouettes,
     mask_cells,
+    refined_by_silhouette,
     rescored_by_silhouette,
     silhouette_agreement,
 )
@@ -64,6 +68,22 @@ def test_the_splat_marks_the_cells_the_points_project_into():
         np.testing.assert_array_equal(sil[n], want)
 
 
+def test_several_hulls_at_once_agree_as_each_hull_alone(car):
+    """silhouette_agreement projects every hull in one product: the mean of each hull's own IoU (its splat from
+    project_points, as the test above checks it), empty hulls left out."""
+    hull, masks, R = car
+    rng = np.random.default_rng(2)
+    hulls = [hull, hull[rng.random(len(hull)) < 0.3] * 0.9, np.zeros((0, 3)), hull + [0.05, 0.0, 0.0]]
+    poses = np.stack([R[3], R[9] @ TURN, rot_x(0.4) @ R[20]])
+    target = mask_cells(masks[3])
+    each = []
+    for points in hulls[:2] + hulls[3:]:
+        sil = hull_silhouettes(points, poses, CAMERA)
+        each.append((sil & target).sum((1, 2)) / (sil | target).sum((1, 2)))
+    np.testing.assert_allclose(silhouette_agreement(hulls, poses, masks[3], CAMERA), np.mean(each, 0))
+    assert silhouette_agreement([np.zeros((0, 3))], poses, masks[3], CAMERA).tolist() == [0.0, 0.0, 0.0]
+
+
 def test_mask_cells_keep_the_cells_more_than_half_covered():
     mask = np.zeros((64, 64), bool)
     mask[:, :40] = True   # columns 0..39: cells of 4 px, cell 9 covers 36..39 fully, cell 10 not at all
@@ -93,6 +113,56 @@ def test_rescoring_is_off_without_weight_hulls_or_mask(car, weight, hulls, mask)
     hyps = [_hypothesis(R[0] @ TURN, 0.51), _hypothesis(R[0], 0.50)]
     m = {"mask": masks[0], "empty": np.zeros_like(masks[0]), None: None}[mask]
     assert rescored_by_silhouette(hyps, [hull] if hulls else None, m, CAMERA, weight) is hyps
+
+
+def test_the_refinement_climbs_the_silhouette_back_to_the_views_pose(car):
+    """Features that say nothing (a flat score): the hulls' outline against the view's mask alone pulls each of
+    two hypotheses 10° off the view's pose back within a few degrees (where both land on it, the lower one is
+    dropped: they stay 10° apart); the score is the sum at the refined pose."""
+    hull, masks, R = car
+    flat = lambda rotations: np.zeros(len(rotations))  # noqa: E731
+    errors_after = []
+    for j in (4, 17, 30):
+        starts = [exp_so3(np.radians(10.0) * axis) @ R[j] for axis in (np.array([0.6, 0.8, 0.0]),
+                                                                     np.array([0.0, 0.6, -0.8]))]
+        out = refined_by_silhouette([_hypothesis(r, 0.0) for r in starts], flat, [hull], masks[j], CAMERA,
+                                    weight=4.0, iterations=12)
+        assert 1 <= len(out) <= 2 and out[0].score >= out[-1].score
+        if len(out) == 2:
+            assert np.degrees(geodesic_distance(out[0].rotation, out[1].rotation)) >= 10.0
+        for h in out:
+            assert h.score == pytest.approx(4.0 * silhouette_agreement([hull], h.rotation, masks[j], CAMERA)[0])
+            np.testing.assert_allclose(pascal_pose_to_rotmat(h.azimuth, h.elevation, h.theta), h.rotation,
+                                       atol=1e-9)
+            errors_after.append(np.degrees(geodesic_distance(h.rotation, R[j])))
+    assert np.mean(errors_after) < 5.0 and max(errors_after) < 8.0
+
+
+def test_the_refinement_never_lowers_the_sum(car):
+    """From wherever it starts (here a flipped hypothesis), with features that do say something, the refined
+    score is at least the start's features + weight × agreement."""
+    hull, masks, R = car
+    rng = np.random.default_rng(3)
+    V = rng.normal(size=(50, 3))
+    features = lambda rotations: np.einsum("nij,kj->nki", np.asarray(rotations), V)[..., 2].mean(1)  # noqa: E731
+    start = _hypothesis(R[8] @ TURN, 0.0)
+    before = features(start.rotation[None])[0] + 2.0 * silhouette_agreement([hull], start.rotation, masks[8],
+                                                                              CAMERA)[0]
+    out = refined_by_silhouette([start], features, [hull], masks[8], CAMERA, weight=2.0, iterations=3)
+    assert out[0].score >= before - 1e-12
+    assert out[0].score == pytest.approx(features(out[0].rotation[None])[0] + 2.0 * silhouette_agreement(
+        [hull], out[0].rotation, masks[8], CAMERA)[0])
+
+
+@pytest.mark.parametrize("iterations, weight, hulls, mask", [(0, 2.0, "hull", "mask"), (3, 0.0, "hull", "mask"),
+                                                             (3, 2.0, None, "mask"), (3, 2.0, "hull", None),
+                                                             (3, 2.0, "hull", "empty")])
+def test_the_refinement_is_off_without_iterations_weight_hulls_or_mask(car, iterations, weight, hulls, mask):
+    hull, masks, R = car
+    hyps = [_hypothesis(R[0] @ TURN, 0.51), _hypothesis(R[0], 0.50)]
+    m = {"mask": masks[0], "empty": np.zeros_like(masks[0]), None: None}[mask]
+    assert refined_by_silhouette(hyps, lambda r: np.zeros(len(r)), [hull] if hulls else None, m, CAMERA, weight,
+                                 iterations) is hyps
 
 
 def test_a_mask_warped_by_a_crop_transform_lands_where_the_crop_puts_its_pixels():
