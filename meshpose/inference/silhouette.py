@@ -38,7 +38,7 @@ __all__ = ["DEFAULT_CELLS", "mask_cells", "hull_silhouettes", "silhouette_agreem
 
 DEFAULT_CELLS = 48  # the grid side the weight was chosen at (BENCHMARKS.md, "a silhouette term")
 # the pattern search's directions: ± each camera axis as a rotation vector (the 26 of the cube scored no better on
-# validation at 4.7 × the cost: BENCHMARKS.md, "a silhouette refinement")
+# validation at about 5 × the cost: BENCHMARKS.md, "a silhouette refinement")
 _DIRECTIONS = np.concatenate([np.eye(3), -np.eye(3)])
 
 
@@ -126,6 +126,7 @@ def refined_by_silhouette(hypotheses: list, feature_score: Callable[[np.ndarray]
     Unchanged when ``iterations`` or ``weight`` is 0, or when :func:`rescored_by_silhouette` would be."""
     if iterations <= 0 or weight <= 0 or not hulls or mask is None or not np.any(mask) or not hypotheses:
         return hypotheses
+
     def total(R: np.ndarray) -> np.ndarray:
         flat = R.reshape(-1, 3, 3)
         return np.asarray(to_numpy(feature_score(flat)), np.float64).reshape(-1) + \
