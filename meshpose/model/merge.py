@@ -462,13 +462,9 @@ def levelling_rotation(R_anchor_from_i, merged) -> np.ndarray:
     ups = ups[ups[:, 2] >= np.cos(np.radians(LEVEL_MAX_TILT_DEG))]
     if not len(ups):
         return np.eye(3)
-    mean_up = ups.mean(axis=0)
-    mean_up /= np.linalg.norm(mean_up)
-    axis = np.cross(mean_up, (0.0, 0.0, 1.0))
-    sin = float(np.linalg.norm(axis))
-    if sin < 1e-12:
-        return np.eye(3)
-    return Rotation.from_rotvec(axis / sin * np.arctan2(sin, float(mean_up[2]))).as_matrix()
+    # one vector pair: scipy returns the shortest-arc rotation (the identity when they are parallel)
+    L, _ = Rotation.align_vectors([[0.0, 0.0, 1.0]], [ups.mean(axis=0)])
+    return L.as_matrix()
 
 
 # ============================================================================ poses and cycles
