@@ -417,10 +417,12 @@ class PoseEstimator:
         masks = [None] * len(maps) if masks is None else list(masks)
         if len(masks) != len(maps):
             raise ValueError(f"{len(masks)} masks for {len(maps)} images")
-        return [self._refined(rescored_by_silhouette(sorted(self._search(fmap, top_k), key=lambda h: -h.score),
-                                                     self.model.hulls, mask, self.camera,
-                                                     self.search.silhouette_weight), fmap, mask if refine else None)
-                for fmap, mask in zip(maps, masks, strict=True)]
+        out = []
+        for fmap, mask in zip(maps, masks, strict=True):
+            hyps = rescored_by_silhouette(sorted(self._search(fmap, top_k), key=lambda h: -h.score), self.model.hulls,
+                                          mask, self.camera, self.search.silhouette_weight)
+            out.append(self._refined(hyps, fmap, mask) if refine else hyps)
+        return out
 
     def _refined(self, hypotheses: list[PoseHypothesis], fmap, mask) -> list[PoseHypothesis]:
         """The rescored hypotheses moved by :func:`refined_by_silhouette` (when ``silhouette_refine_iterations``)."""
