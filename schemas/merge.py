@@ -80,6 +80,27 @@ def read_category_hull(path: str | Path, missing_ok: bool = False) -> list[np.nd
     return [points[instance == i] for i in np.unique(instance)]
 
 
+PHOTO_POSES_NPZ = NpzSpec("training photos' poses", {
+    "rotations": ArraySpec("float64", ("M", 3, 3), "the training photos' cameras, model frame → camera (x_cam = "
+                                                   "R·X + (0, 0, −distance)): merge's found without annotation "
+                                                   "(each merged instance's view-set input camera turned by its "
+                                                   "alignment), upper_bound's the true poses"),
+})
+
+
+def write_photo_poses(path: str | Path, rotations) -> None:
+    """Write the training photos' rotations (M, 3, 3) as ``PHOTO_POSES_NPZ`` atomically."""
+    write_npz(path, {"rotations": np.asarray(rotations, np.float64).reshape(-1, 3, 3)}, PHOTO_POSES_NPZ)
+
+
+def read_photo_poses(path: str | Path, missing_ok: bool = False) -> np.ndarray | None:
+    """The (M, 3, 3) float64 rotations of a ``PHOTO_POSES_NPZ`` file (None when it does not exist and
+    ``missing_ok``: a model folder written without them)."""
+    if missing_ok and not Path(path).is_file():
+        return None
+    return read_npz(path, PHOTO_POSES_NPZ)["rotations"]
+
+
 def read_category_mesh(path: str | Path, d: int) -> dict[str, np.ndarray]:
     """Read a category mesh whose features must have dimension ``d`` (its encoder's); ArtifactError naming the
     file otherwise."""

@@ -1,8 +1,10 @@
 """A trained category model's folder: ``encoder.pt`` (weights + :class:`ModelSettings`) and
 ``category_mesh.npz`` (schemas.merge.CATEGORY_MESH_NPZ), and optionally ``category_hull.npz``
 (schemas.merge.CATEGORY_HULL_NPZ: the instances' carved hulls in the model's frame, which the search's silhouette
-term compares with the test image's mask). merge, upper_bound and few_shot write this layout;
-evaluate, ``pipeline predict`` and the benchmarks read it through ``meshpose.inference.model``."""
+term compares with the test image's mask), and ``photo_poses.npz`` (schemas.merge.PHOTO_POSES_NPZ: the
+training photos' cameras in the model's frame, whose elevations the search's elevation prior keeps to). merge,
+upper_bound and few_shot write this layout; evaluate, ``pipeline predict`` and the benchmarks read it through
+``meshpose.inference.model``."""
 
 from __future__ import annotations
 
@@ -14,6 +16,27 @@ from pydantic import BaseModel, ConfigDict, Field
 ENCODER_FILE = "encoder.pt"
 MESH_FILE = "category_mesh.npz"
 HULL_FILE = "category_hull.npz"  # optional: the instances' carved hulls, for the search's silhouette term
+PHOTO_POSES_FILE = "photo_poses.npz"  # optional: the training photos' cameras, for the search's elevation prior
+
+
+def write_optional_files(folder: str | Path, hulls: list | None, photo_rotations) -> list[Path]:
+    """Write a model folder's optional files for what is given — ``HULL_FILE`` from ``hulls`` (H arrays (P_i, 3),
+    the model's frame), ``PHOTO_POSES_FILE`` from ``photo_rotations`` ((M, 3, 3) model frame → camera) — and
+    remove an old one for what is not (None or empty); returns the paths written."""
+    from schemas.merge import write_category_hull, write_photo_poses
+
+    folder = Path(folder)
+    written = []
+    for path, part, write in ((folder / HULL_FILE, hulls if hulls and any(len(h) for h in hulls) else None,
+                               write_category_hull),
+                              (folder / PHOTO_POSES_FILE, photo_rotations if photo_rotations is not None
+                               and len(photo_rotations) else None, write_photo_poses)):
+        if part is None:
+            path.unlink(missing_ok=True)
+        else:
+            write(path, part)
+            written.append(path)
+    return written
 
 
 def is_model_folder(folder: str | Path) -> bool:

@@ -8,8 +8,9 @@ every merged alignment is decided again by the instances' carved visual hulls ('
 alignment is refined by registering its hull onto the anchor's ('register'), before the features are averaged
 again (meshpose.model.hull_alignment). With ``level_frame`` the finished model is turned so that the merged
 instances' mean up is its up (meshpose.model.merge.levelling_rotation). Writes a category
-model folder (``schemas.model``): evaluate scores it, ``pipeline predict`` uses it. Like train, it never reads
-ground truth.
+model folder (``schemas.model``; with the merged instances' carved hulls, and their input photos' cameras in the
+category frame for the search's elevation prior): evaluate scores it, ``pipeline predict`` uses it. Like train,
+it never reads ground truth.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from pydantic import Field
 from meshpose.geometry.pose import geodesic_distance
 from meshpose.inference.model import load_encoder, save_category_model
 from meshpose.model.hull_alignment import front_back_asymmetry, hull_aligned, hulls_tell_front_from_back
-from meshpose.model.merge import MergeSettings, category_from_alignments, levelling_rotation
+from meshpose.model.merge import MergeSettings, category_from_alignments, compose_view_rotations, levelling_rotation
 from meshpose.model.orbit_calibration import view_silhouettes
 from meshpose.model.trainer import TrainConfig, finetune_category_mesh
 from meshpose.model.visual_hull import hull_points
@@ -43,7 +44,7 @@ from stages.base import (
 )
 from stages.catalog.images import input_photos
 from stages.catalog.models import instance_meshes
-from stages.catalog.training_views import calibration, stack_views, view_checks
+from stages.catalog.training_views import calibration, input_camera_rotation, stack_views, view_checks
 from stages.catalog.views import view_sets
 
 STAGE = "merge"
@@ -110,7 +111,8 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     vertices = (np.asarray(meshes.vertices, np.float64) @ level.T).astype(np.float32)   # the identity: exact
     category_hulls = [hulls[i] @ rotations[i].T for i in np.flatnonzero(merged.merged)]
     outputs = save_category_model(out, encoder, settings.model_copy(update={"frame": "learned"}), vertices,
-                                  meshes.faces, features.numpy(), meshes.clutter, category_hulls)
+                                  meshes.faces, features.numpy(), meshes.clutter, category_hulls,
+                                  photo_rotations(ws, chosen, rotations))
     rows = [AlignmentRow(object_id=inst.object_id, mesh_index=inst.mesh_index,
                          rotation=rotations[inst.mesh_index].ravel().tolist(),
                          score=float(merged.scores[inst.mesh_index]),
@@ -134,6 +136,18 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     return finish_stage(ws, STAGE, {"base": base.model_dump(), STAGE: cfg.model_dump(),
                                     "train": params.get("train", {})}, result, started,
                         {"alignments": AlignmentRow.SCHEMA_VERSION})
+
+
+def photo_rotations(ws: Workspace, chosen: list, rotations: np.ndarray) -> np.ndarray:
+    """(M, 3, 3) float64 the chosen instances' input photos' cameras in the category frame (category frame →
+    camera), the search's elevation prior: each view set's input camera (train's calibration, else nominal)
+    turned by the instance's alignment, P·R*ᵀ. rotations: (Y, 3, 3) R_category_from_i by mesh index."""
+    calibrated = calibration(ws)
+    if not chosen:
+        return np.zeros((0, 3, 3))
+    return np.concatenate([compose_view_rotations(
+        input_camera_rotation(None if calibrated is None else calibrated[inst.object_id]),
+        rotations[inst.mesh_index]) for inst in chosen])
 
 
 def instance_hulls(ws: Workspace, meshes, settings, merged: np.ndarray, measure_asymmetry: bool = True

@@ -24,7 +24,7 @@ from meshpose.model.orbit_calibration import view_silhouettes
 from meshpose.model.trainer import TrainConfig, train_with_progress
 from meshpose.model.visual_hull import hulls_by_group
 from schemas.manifest import StageManifest
-from schemas.model import ENCODER_FILE, HULL_FILE, MESH_FILE
+from schemas.model import ENCODER_FILE, HULL_FILE, MESH_FILE, PHOTO_POSES_FILE
 from stages.base import (
     BaseConfig,
     StageConfig,
@@ -50,11 +50,13 @@ class Config(StageConfig):
 
 
 def exact_views(ws: Workspace, category: str, input_photo: bool = False
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Exact emulated views of every training instance segment kept, on generate's grid and at its view size,
     upscaled like superres did; with ``input_photo`` each instance's segmented photo too, at its true pose (as
     train.input_photo gives the zero-annotation model). Returns images (N, S, S, 3) uint8, rotations (N, 3, 3)
-    float32, object frame → camera, and (N,) int64 the instance each image is a view of (−1 for the photos)."""
+    float32, object frame → camera, (N,) int64 the instance each image is a view of (−1 for the photos), and the
+    training photos' true rotations (M, 3, 3) float64 (the elevation prior's, as merge gives zero-annotation its
+    photos' found ones)."""
     from meshpose.synth import EmulatorNoise, emulate_views
 
     sets = view_sets(ws, "generate")
@@ -63,7 +65,7 @@ def exact_views(ws: Workspace, category: str, input_photo: bool = False
     truth = HiddenTruth(ws)
     rows = training_segments(ws)
     photos = input_photos(ws, [row.image_id for row in rows]) if input_photo else {}
-    images, rotations, instance = [], [], []
+    images, rotations, instance, photo_rotations = [], [], [], []
     for index, row in enumerate(rows):
         vs = sets[row.image_id]
         inst = truth.instance(row, size, category)
@@ -72,11 +74,13 @@ def exact_views(ws: Workspace, category: str, input_photo: bool = False
         images.append(upscale(views.images))
         rotations.append(pascal_pose_to_rotmat(*views.true_poses.T))
         instance.append(np.full(len(views.images), index, np.int64))
+        photo_rotations.append(pascal_pose_to_rotmat(*np.asarray(inst.pose, np.float64)[:, None]))
         if input_photo:
             images.append(resized_photo(photos[row.image_id], images[-1].shape[1])[None])
-            rotations.append(pascal_pose_to_rotmat(*np.asarray(inst.pose, np.float64)[:, None]))
+            rotations.append(photo_rotations[-1])
             instance.append(np.full(1, -1, np.int64))
-    return np.concatenate(images), np.concatenate(rotations).astype(np.float32), np.concatenate(instance)
+    return (np.concatenate(images), np.concatenate(rotations).astype(np.float32), np.concatenate(instance),
+            np.concatenate(photo_rotations).astype(np.float64))
 
 
 def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> StageManifest:
@@ -89,12 +93,12 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     config = {"base": base.model_dump(), STAGE: cfg.model_dump(), "train": params.get("train", {})}
     result = StageResult()
     # a disabled or real-data run leaves no old model behind
-    for stale in (out / ENCODER_FILE, out / MESH_FILE, out / HULL_FILE):
+    for stale in (out / ENCODER_FILE, out / MESH_FILE, out / HULL_FILE, out / PHOTO_POSES_FILE):
         stale.unlink(missing_ok=True)
     if not cfg.enabled or not has_hidden_shapes(ws):
         result.counts = {"trained": 0}
         return finish_stage(ws, STAGE, config, result, started)
-    images, rotations, instance = exact_views(ws, base.category, train_cfg.input_photo)
+    images, rotations, instance, photos = exact_views(ws, base.category, train_cfg.input_photo)
     require_usable(STAGE, len(images), "exact views")
     train_config = train_cfg.for_run(base.seed, base.device)
     trained = train_with_progress(images, np.zeros(len(images), np.int64), rotations, train_config,
@@ -104,6 +108,7 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     result.outputs = save_category_model(out, trained.encoder, settings, trained.vertices, trained.faces,
                                          trained.features[0].detach().cpu().numpy(), clutter,
                                          hulls_by_group(view_silhouettes(images), rotations, instance,
-                                                        settings.image_size, settings.focal_px, settings.distance))
+                                                        settings.image_size, settings.focal_px, settings.distance),
+                                         photos)
     result.counts = {"trained": 1, "views": int(len(images)), "epochs": train_config.epochs}
     return finish_stage(ws, STAGE, config, result, started)

@@ -32,8 +32,8 @@ from schemas.estimator import (
     SearchTablesInfo,
 )
 from schemas.io import ArtifactError, atomic_path, atomic_write_text
-from schemas.merge import read_category_hull, read_category_mesh, write_category_hull, write_category_mesh
-from schemas.model import HULL_FILE, MESH_FILE, ModelSettings
+from schemas.merge import read_category_hull, read_category_mesh, read_photo_poses, write_category_mesh
+from schemas.model import HULL_FILE, MESH_FILE, PHOTO_POSES_FILE, ModelSettings, write_optional_files
 from schemas.npz import read_npz, write_npz
 
 __all__ = ["StoredGrid", "OnnxEncoder", "ExportedModel", "export_estimator", "load_exported_model",
@@ -138,6 +138,7 @@ class ExportedModel:
         vertices (K, 3) float32, faces (F, 3) int64, features (K, d) float32 unit rows, clutter (C, d) float32:
             the category mesh. grid: the stored :class:`StoredGrid`. manifest: the folder's manifest.
         hulls: the instances' hulls (H arrays (P_i, 3) float32, the model's frame) for the silhouette term, or None.
+        photo_rotations: (M, 3, 3) float64 the training photos' cameras for the elevation prior, or None.
     """
 
     encoder: OnnxEncoder
@@ -151,6 +152,7 @@ class ExportedModel:
     folder: Path | None = None
     device: str = field(default="cpu")
     hulls: list[np.ndarray] | None = None
+    photo_rotations: np.ndarray | None = None
 
     @property
     def camera(self) -> VirtualCamera:
@@ -192,7 +194,8 @@ def load_exported_model(folder: str | Path, providers=None) -> ExportedModel:
                       s.image_size, s.focal_px, s.distance, tables, t.coarse_step_deg, t.coarse_vertices)
     encoder = OnnxEncoder(folder / ENCODER_ONNX, s.image_size, providers)
     return ExportedModel(encoder, s, mesh["vertices"], mesh["faces"], mesh["features"], mesh["clutter"], grid,
-                         manifest, folder, hulls=read_category_hull(folder / HULL_FILE, missing_ok=True))
+                         manifest, folder, hulls=read_category_hull(folder / HULL_FILE, missing_ok=True),
+                         photo_rotations=read_photo_poses(folder / PHOTO_POSES_FILE, missing_ok=True))
 
 
 def export_estimator(model_dir: str | Path, target: str | Path, search=None, opset: int = DYNAMO_MIN_OPSET) -> Path:
@@ -200,8 +203,8 @@ def export_estimator(model_dir: str | Path, target: str | Path, search=None, ops
 
     Args:
         model_dir: a model folder (encoder.pt, category_mesh.npz) or a workspace root holding artifacts/merge.
-        target: the folder to write (created; its four files replaced, and ``category_hull.npz`` when the model
-            has hulls).
+        target: the folder to write (created; its four files replaced, and ``category_hull.npz`` / ``photo_poses.npz``
+            when the model has hulls / training photos' poses).
         search: the :class:`~meshpose.inference.predictor.SearchSettings` whose pose grid is stored (default:
             evaluate's defaults); the exported model searches with this grid only.
         opset: the ONNX opset of encoder.onnx (:func:`meshpose.backends.onnx_export.export_onnx`: torch's dynamo
@@ -233,10 +236,7 @@ def export_estimator(model_dir: str | Path, target: str | Path, search=None, ops
     write_npz(target / POSE_GRID_FILE, {"angles": grid.angles, "rotations": grid.rotations, "azimuth_deg": az,
                                         "elevation_deg": el, "theta_deg": th, **arrays}, POSE_GRID_NPZ)
     write_category_mesh(target / MESH_FILE, model.vertices, model.faces, model.features, model.clutter)
-    if model.hulls is None:
-        (target / HULL_FILE).unlink(missing_ok=True)
-    else:
-        write_category_hull(target / HULL_FILE, model.hulls)
+    write_optional_files(target, model.hulls, model.photo_rotations)
     manifest = EstimatorManifest(
         versions={"meshpose": _version("meshpose"), "torch": torch.__version__,
                   "onnx_opset": str(written_opset(opset, exporter))},

@@ -3,7 +3,8 @@
 Folder layout (``schemas.model``): ``encoder.pt`` — ``{"state_dict", "settings_json"}`` written atomically and
 loaded with ``torch.load(weights_only=True)`` (no pickled code runs), the settings validated as
 :class:`~schemas.model.ModelSettings`; ``category_mesh.npz`` — vertices (K, 3), faces (F, 3), features (K, d)
-unit rows, clutter (C, d), checked against ``schemas.merge.CATEGORY_MESH_NPZ``.
+unit rows, clutter (C, d), checked against ``schemas.merge.CATEGORY_MESH_NPZ``; optionally ``category_hull.npz``
+(the instances' carved hulls) and ``photo_poses.npz`` (the training photos' cameras, model frame → camera).
 """
 
 from __future__ import annotations
@@ -16,8 +17,16 @@ import torch
 
 from meshpose.checkpoints import read_checkpoint, write_checkpoint
 from meshpose.model.camera import VirtualCamera
-from schemas.merge import read_category_hull, read_category_mesh, write_category_hull, write_category_mesh
-from schemas.model import ENCODER_FILE, HULL_FILE, MESH_FILE, ModelSettings, is_model_folder
+from schemas.merge import read_category_hull, read_category_mesh, read_photo_poses, write_category_mesh
+from schemas.model import (
+    ENCODER_FILE,
+    HULL_FILE,
+    MESH_FILE,
+    PHOTO_POSES_FILE,
+    ModelSettings,
+    is_model_folder,
+    write_optional_files,
+)
 from schemas.parquet import ArtifactError
 
 __all__ = ["CategoryModel", "save_encoder", "load_encoder", "save_category_model", "load_category_model",
@@ -42,6 +51,8 @@ class CategoryModel:
         folder: where it was read from (None when built in memory).
         hulls: the instances' carved hulls, H arrays (P_i, 3) float32 in the model's frame (object units), which
             the search's silhouette term projects; None when the folder has no ``category_hull.npz``.
+        photo_rotations: (M, 3, 3) float64 the training photos' cameras (model frame → camera), whose
+            elevations the search's elevation prior keeps to; None when the folder has no ``photo_poses.npz``.
     """
 
     encoder: torch.nn.Module
@@ -52,6 +63,7 @@ class CategoryModel:
     clutter: np.ndarray
     folder: Path | None = None
     hulls: list[np.ndarray] | None = None
+    photo_rotations: np.ndarray | None = None
 
     @property
     def camera(self) -> VirtualCamera:
@@ -95,18 +107,15 @@ def load_encoder(path: Path, device: str | torch.device = "cpu") -> tuple[torch.
 
 
 def save_category_model(folder: Path, encoder: torch.nn.Module, settings: ModelSettings, vertices, faces, features,
-                        clutter, hulls: list[np.ndarray] | None = None) -> list[Path]:
-    """Write a model folder (``encoder.pt``, ``category_mesh.npz``, and ``category_hull.npz`` when ``hulls``, H
-    arrays (P_i, 3) in the model's frame, are given; an old hull file is removed otherwise); returns the paths
-    written."""
+                        clutter, hulls: list[np.ndarray] | None = None,
+                        photo_rotations: np.ndarray | None = None) -> list[Path]:
+    """Write a model folder (``encoder.pt``, ``category_mesh.npz``; ``category_hull.npz`` when ``hulls``, H
+    arrays (P_i, 3) in the model's frame, are given, and ``photo_poses.npz`` when ``photo_rotations``, (M, 3, 3)
+    model frame → camera, are; an old optional file is removed otherwise); returns the paths written."""
     folder = Path(folder)
     save_encoder(folder / ENCODER_FILE, encoder, settings)
     write_category_mesh(folder / MESH_FILE, vertices, faces, features, clutter)
-    if hulls is None or not any(len(h) for h in hulls):
-        (folder / HULL_FILE).unlink(missing_ok=True)
-        return [folder / ENCODER_FILE, folder / MESH_FILE]
-    write_category_hull(folder / HULL_FILE, hulls)
-    return [folder / ENCODER_FILE, folder / MESH_FILE, folder / HULL_FILE]
+    return [folder / ENCODER_FILE, folder / MESH_FILE, *write_optional_files(folder, hulls, photo_rotations)]
 
 
 def load_category_model(folder: Path, device: str | torch.device = "cpu") -> CategoryModel:
@@ -115,4 +124,5 @@ def load_category_model(folder: Path, device: str | torch.device = "cpu") -> Cat
     encoder, settings = load_encoder(folder / ENCODER_FILE, device)
     mesh = read_category_mesh(folder / MESH_FILE, settings.d)
     return CategoryModel(encoder, settings, mesh["vertices"], mesh["faces"], mesh["features"], mesh["clutter"],
-                         folder, read_category_hull(folder / HULL_FILE, missing_ok=True))
+                         folder, read_category_hull(folder / HULL_FILE, missing_ok=True),
+                         read_photo_poses(folder / PHOTO_POSES_FILE, missing_ok=True))

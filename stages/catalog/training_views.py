@@ -12,7 +12,18 @@ from stages.base import ConfigError, Workspace
 from stages.catalog.images import resized_photo
 from stages.catalog.views import ViewSet
 
-__all__ = ['stack_views', 'calibration', 'view_checks', 'view_check_rows']
+__all__ = ['stack_views', 'input_camera_rotation', 'calibration', 'view_checks', 'view_check_rows']
+
+
+def input_camera_rotation(calibrated: CalibrationRow | None) -> np.ndarray:
+    """(1, 3, 3) float64 the rotation of a view set's input camera in its instance frame: on train's calibrated
+    orbit (Δaz = Δel = 0 at the calibrated elevation and roll), or the nominal LookAt(0, 0) without calibration."""
+    from meshpose.geometry.views import nominal_view_rotmat
+    from meshpose.model.orbit_calibration import orbit_rotations
+
+    if calibrated is None:
+        return np.asarray(nominal_view_rotmat(0.0, 0.0), np.float64)[None]
+    return orbit_rotations(np.zeros((1, 2)), calibrated.elevation_deg, calibrated.theta_deg).numpy()
 
 
 def stack_views(ws: Workspace, sets: list[ViewSet], calibrated: dict[str, CalibrationRow] | None = None,
@@ -31,7 +42,6 @@ def stack_views(ws: Workspace, sets: list[ViewSet], calibrated: dict[str, Calibr
     orbit), zoomed like its views.
     Returns images (N, S, S, 3) uint8, set ids (N,) int64 (position in ``sets``), rotations (N, 3, 3) float32.
     """
-    from meshpose.geometry.views import nominal_view_rotmat
     from meshpose.model.merge import compose_view_rotations
     from meshpose.model.orbit_calibration import orbit_rotations, rescale_views
     from meshpose.model.view_check import twin_rotations
@@ -42,11 +52,11 @@ def stack_views(ws: Workspace, sets: list[ViewSet], calibrated: dict[str, Calibr
         photo = None if photos is None else resized_photo(photos[vs.object_id], views.shape[1])[None]
         if calibrated is None:
             R = vs.nominal_rotations
-            R_input = nominal_view_rotmat(0.0, 0.0)[None]
+            R_input = input_camera_rotation(None)
         else:
             c = calibrated[vs.object_id]
             R = orbit_rotations(vs.deltas_deg, c.elevation_deg, c.theta_deg).numpy()
-            R_input = orbit_rotations(np.zeros((1, 2)), c.elevation_deg, c.theta_deg).numpy()
+            R_input = input_camera_rotation(c)
             views = rescale_views(views, c.scale)
             photo = None if photo is None else rescale_views(photo, c.scale)
         if checks is not None:

@@ -15,8 +15,8 @@ from meshpose.geometry.pose import geodesic_distance
 from meshpose.inference.exported import export_estimator, load_exported_model
 from meshpose.inference.predictor import PoseEstimator, SearchSettings
 from schemas.estimator import ENCODER_ONNX, ESTIMATOR_MANIFEST, POSE_GRID_FILE, EstimatorManifest
-from schemas.merge import read_category_hull
-from schemas.model import HULL_FILE, MESH_FILE
+from schemas.merge import read_category_hull, read_photo_poses
+from schemas.model import HULL_FILE, MESH_FILE, PHOTO_POSES_FILE
 from schemas.parquet import ArtifactError
 
 # On the smoke model the exported and the torch estimator differ only by the encoder's float rounding under
@@ -47,6 +47,9 @@ def test_the_folder_holds_the_four_files_and_a_valid_manifest(exported, smoke_mo
     assert hulls is not None and len(hulls) == len(source)
     for a, b in zip(hulls, source, strict=True):
         np.testing.assert_array_equal(a, b)
+    # and the training photos' poses for the elevation prior
+    photos = read_photo_poses(smoke_model_workspace / "artifacts" / "merge" / PHOTO_POSES_FILE)
+    np.testing.assert_array_equal(load_exported_model(exported).photo_rotations, photos)
     manifest = EstimatorManifest.model_validate_json((exported / ESTIMATOR_MANIFEST).read_text())
     model = load_exported_model(exported)
     assert manifest.category == "car" and manifest.settings == model.settings
