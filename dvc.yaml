@@ -399,6 +399,7 @@ stages:
     - meshpose/geometry/torch_pose.py
     - meshpose/imageio.py
     - meshpose/inference/__init__.py
+    - meshpose/inference/elevation_prior.py
     - meshpose/inference/exported.py
     - meshpose/inference/gather.py
     - meshpose/inference/grid.py

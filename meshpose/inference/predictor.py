@@ -32,8 +32,10 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from meshpose.arrays import to_numpy
 from meshpose.backends.crop import warp_mask
 from meshpose.geometry.pose import rotmat_to_pascal_pose
+from meshpose.inference.elevation_prior import ElevationPrior
 from meshpose.inference.exported import (
     ExportedModel,
     exported_search_settings,
@@ -121,6 +123,16 @@ class SearchSettings(BaseModel):
                              "(meshpose.inference.silhouette.refined_by_silhouette; chosen on the validation split, "
                              "BENCHMARKS.md 'a silhouette refinement'); box crops (a box or a segmentation: "
                              "pipeline predict, evaluate.crop=segment) are not refined, they lost with it; 0 = off")
+    elevation_prior_weight: float = Field(
+        3.0, ge=0, description="weight (score per radian) of the elevation prior added to each top-k hypothesis's "
+                               "score before the silhouette rescoring, and inside its refinement: minus the angle by "
+                               "which the hypothesis's camera lies outside the band of the training photos' "
+                               "elevations (meshpose.inference.elevation_prior; chosen on the validation split, "
+                               "BENCHMARKS.md 'an elevation prior'; a model without photo_poses.npz is searched "
+                               "without it); 0 = off, the paper's score")
+    elevation_prior_sigmas: float = Field(
+        1.0, gt=0, le=10, description="half-width of the elevation prior's band in standard deviations of the "
+                                      "training photos' elevations, about their mean")
     box_centre_shifts_px: tuple[float, ...] = Field(
         (-6.0, -3.0, 0.0, 3.0, 6.0),
         description="fast mode, box crops (a given box or a segmentation, not the annotation's camera): after the "
@@ -248,6 +260,8 @@ class PoseEstimator:
         self.features = np.asarray(model.features, np.float32)
         self.clutter = np.asarray(model.clutter, np.float32)
         self.alignment = None if alignment is None else check_rotation(alignment)
+        self.prior = ElevationPrior.from_photos(model.photo_rotations, self.search.elevation_prior_weight,
+                                                self.search.elevation_prior_sigmas)
         self.category = _category_of(model)
         self.extent = tuple(float(e) for e in (extent or CATEGORY_HALF_EXTENTS.get(self.category or "",
                                                                                     DEFAULT_HALF_EXTENT)))
@@ -419,19 +433,30 @@ class PoseEstimator:
             raise ValueError(f"{len(masks)} masks for {len(maps)} images")
         out = []
         for fmap, mask in zip(maps, masks, strict=True):
-            hyps = rescored_by_silhouette(sorted(self._search(fmap, top_k), key=lambda h: -h.score), self.model.hulls,
+            hyps = rescored_by_silhouette(self._with_prior(self._search(fmap, top_k)), self.model.hulls,
                                           mask, self.camera, self.search.silhouette_weight)
             out.append(self._refined(hyps, fmap, mask) if refine else hyps)
         return out
 
+    def _with_prior(self, hypotheses: list[PoseHypothesis]) -> list[PoseHypothesis]:
+        """The search's hypotheses, best first, with the elevation prior added to their scores (when it is on)."""
+        if self.prior is not None and hypotheses:
+            prior = self.prior(np.stack([h.rotation for h in hypotheses]))
+            hypotheses = [replace(h, score=float(h.score + p)) for h, p in zip(hypotheses, prior, strict=True)]
+        return sorted(hypotheses, key=lambda h: -h.score)
+
     def _refined(self, hypotheses: list[PoseHypothesis], fmap, mask) -> list[PoseHypothesis]:
-        """The rescored hypotheses moved by :func:`refined_by_silhouette` (when ``silhouette_refine_iterations``)."""
+        """The rescored hypotheses moved by :func:`refined_by_silhouette` (when ``silhouette_refine_iterations``)
+        on the features' score + the elevation prior (when on) + the silhouette term."""
         if self.search.silhouette_refine_iterations <= 0 or mask is None:
             return hypotheses
         with no_grad_for(fmap):
             scorer = feature_map_scorer(fmap, self.model.vertices, self.features, self.camera, self.search_clutter,
                                         self.search.background_weight)
-            return refined_by_silhouette(hypotheses, scorer, self.model.hulls, mask, self.camera,
+            prior = self.prior
+            score = scorer if prior is None else \
+                (lambda R: np.asarray(to_numpy(scorer(R)), np.float64).reshape(-1) + prior(R))
+            return refined_by_silhouette(hypotheses, score, self.model.hulls, mask, self.camera,
                                          self.search.silhouette_weight, self.search.silhouette_refine_iterations)
 
     @property

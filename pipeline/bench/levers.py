@@ -38,7 +38,8 @@ class Row:
 
 
 # each row switches one lever on over the row before; the last row is the default preset
-_UNREFINED = ("evaluate.silhouette_refine_iterations=0",)
+_NO_PRIOR = ("evaluate.elevation_prior_weight=0",)
+_UNREFINED = ("evaluate.silhouette_refine_iterations=0", *_NO_PRIOR)
 _TILTED_FRAME = ("merge.level_frame=false", *_UNREFINED)
 _FULL_ALIGNMENT = ("evaluate.alignment=rotation", *_TILTED_FRAME)
 _SHADOW_KEPT = ("segment.remove_shadow=false", *_FULL_ALIGNMENT)
@@ -61,7 +62,9 @@ ROWS: tuple[Row, ...] = (
         _TILTED_FRAME),
     Row("+ levelled frame", "the category model turned so that the instances' mean up is its up", _UNREFINED),
     Row("+ silhouette refinement", "each rescored hypothesis moved by a pattern search on the features' score + "
-                                   "the silhouette term (the default)", ()),
+                                   "the silhouette term", _NO_PRIOR),
+    Row("+ elevation prior", "each hypothesis penalised by how far its camera lies outside the band of the training "
+                             "photos' elevations (the default)", ()),
 )
 WORLDS = ("hard", "clean", "cad")
 

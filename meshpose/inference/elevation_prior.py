@@ -1,0 +1,68 @@
+"""The search's elevation prior (an improvement over the paper): photos of a category are taken from a narrow band
+of elevations, and the training photos say which.
+
+Every merged training instance's input photo has a pose in the model's frame without any annotation: the input
+camera of its own view set (train's orbit calibration gives its elevation and roll in the upright instance frame),
+turned into the category frame by the merge's alignment. Their elevations span the band the category's photos
+come from (PASCAL3D+'s cars: mostly 0–30° above the horizon; the synthetic world draws its photos from one range
+for training and test alike). A hypothesis whose camera lies outside that band is penalised in proportion to how
+far outside it lies:
+
+    prior(R) = −weight · max(0, low − e(R), e(R) − high),    e(R) = arcsin(R₃₃) (radians),
+    low, high = mean ∓ sigmas · std of the photos' elevations.
+
+The photos' elevations are the calibration's estimates, noisy and with outliers, so the band is their mean ± a
+multiple of their spread rather than their extremes: on the validation split 1 standard deviation scored best,
+the extremes (at any margin) and wider or narrower bands less (BENCHMARKS.md, "an elevation prior").
+
+The neural mesh is a sphere and its features alone often cannot tell a camera 20° above the car from one 20°
+below it (the hard world's worst seed puts most of its misses' cameras 25–63° below the truth, BENCHMARKS.md).
+The prior is learned from the same unannotated photos the model is, so it holds wherever the test photos are
+taken like the training photos. Numpy only, so the exported estimator runs the same code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["ElevationPrior", "camera_elevations"]
+
+
+def camera_elevations(rotations: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) model frame → camera rotations → (...,) float64 the camera's elevation above the frame's xy
+    plane, radians in [−π/2, π/2] (the PASCAL3D+ elevation of ``meshpose.geometry.pose.rotmat_to_pascal_pose``:
+    the camera centre is ``distance · R[2, :]``)."""
+    return np.arcsin(np.clip(np.asarray(rotations, np.float64)[..., 2, 2], -1.0, 1.0))
+
+
+@dataclass(frozen=True)
+class ElevationPrior:
+    """A hinge penalty on a hypothesis's camera elevation outside [low, high] (radians).
+
+    Attributes:
+        low, high: the band's ends, radians (low ≤ high). weight: score units per radian outside the band (> 0).
+    """
+
+    low: float
+    high: float
+    weight: float
+
+    @classmethod
+    def from_photos(cls, photo_rotations: np.ndarray | None, weight: float, sigmas: float
+                    ) -> ElevationPrior | None:
+        """The prior of the training photos' cameras, (M, 3, 3) model frame → camera: the band is their
+        elevations' mean ± ``sigmas`` standard deviations. None when ``weight`` is 0 or there are fewer than two
+        photos (the search then runs without it)."""
+        if weight <= 0 or photo_rotations is None or len(photo_rotations) < 2:
+            return None
+        e = camera_elevations(photo_rotations)
+        half = sigmas * float(e.std())
+        return cls(float(e.mean() - half), float(e.mean() + half), float(weight))
+
+    def __call__(self, rotations: np.ndarray) -> np.ndarray:
+        """(n, 3, 3) model frame → camera → (n,) float64 ≤ 0, the score each pose's elevation adds."""
+        e = camera_elevations(np.asarray(rotations, np.float64).reshape(-1, 3, 3))
+        outside = np.maximum(0.0, np.maximum(self.low - e, e - self.high))
+        return -self.weight * outside
