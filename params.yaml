@@ -144,7 +144,7 @@ evaluate:
   silhouette_weight: 4.0
   silhouette_refine_iterations: 4
   elevation_prior_weight: 3.0
-  elevation_prior_sigmas: 1.0
+  elevation_prior_sigmas: 1.5
   box_centre_shifts_px: [-6.0, -3.0, 0.0, 3.0, 6.0]
   protocols: [zero_annotation, upper_bound]
   crop: known

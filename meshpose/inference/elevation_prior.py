@@ -4,16 +4,18 @@ of elevations, and the training photos say which.
 Every merged training instance's input photo has a pose in the model's frame without any annotation: the input
 camera of its own view set (train's orbit calibration gives its elevation and roll in the upright instance frame),
 turned into the category frame by the merge's alignment. Their elevations span the band the category's photos
-come from (PASCAL3D+'s cars: mostly 0–30° above the horizon; the synthetic world draws its photos from one range
-for training and test alike). A hypothesis whose camera lies outside that band is penalised in proportion to how
-far outside it lies:
+come from. A hypothesis whose camera lies outside that band is penalised in proportion to how far outside it
+lies:
 
     prior(R) = −weight · max(0, low − e(R), e(R) − high),    e(R) = arcsin(R₃₃) (radians),
     low, high = mean ∓ sigmas · std of the photos' elevations.
 
 The photos' elevations are the calibration's estimates, noisy and with outliers, so the band is their mean ± a
-multiple of their spread rather than their extremes: on the validation split 1 standard deviation scored best,
-the extremes (at any margin) and wider or narrower bands less (BENCHMARKS.md, "an elevation prior").
+multiple of their spread rather than their extremes (± 0, 5 or 10°, which gained less). How wide depends on how the
+test photos are taken: the synthetic world draws its training photos from −10…40° and its evaluation photos from
+0…30°, which favours a narrow band (1 standard deviation scored best on its validation split and lost on a
+validation split drawn at the training photos' elevations); 1.5 standard deviations gains on both
+(BENCHMARKS.md, "an elevation prior").
 
 The neural mesh is a sphere and its features alone often cannot tell a camera 20° above the car from one 20°
 below it (the hard world's worst seed puts most of its misses' cameras 25–63° below the truth, BENCHMARKS.md).

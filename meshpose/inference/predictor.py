@@ -131,8 +131,10 @@ class SearchSettings(BaseModel):
                                "BENCHMARKS.md 'an elevation prior'; a model without photo_poses.npz is searched "
                                "without it); 0 = off, the paper's score")
     elevation_prior_sigmas: float = Field(
-        1.0, gt=0, le=10, description="half-width of the elevation prior's band in standard deviations of the "
-                                      "training photos' elevations, about their mean")
+        1.5, gt=0, le=10, description="half-width of the elevation prior's band in standard deviations of the "
+                                      "training photos' elevations, about their mean (chosen on two validation "
+                                      "splits, the world's and one with its photos drawn at the training photos' "
+                                      "elevations: 1 gains more on the first and loses on the second)")
     box_centre_shifts_px: tuple[float, ...] = Field(
         (-6.0, -3.0, 0.0, 3.0, 6.0),
         description="fast mode, box crops (a given box or a segmentation, not the annotation's camera): after the "
