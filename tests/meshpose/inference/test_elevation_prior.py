@@ -101,3 +101,27 @@ def test_the_upper_bound_writes_the_training_photos_true_poses(smoke_model_works
         g = truth[row.image_id]
         expected = pascal_pose_to_rotmat(*np.radians([g.azimuth_deg, g.elevation_deg, g.theta_deg]))
         np.testing.assert_allclose(photo, expected, atol=1e-9)
+
+
+def test_the_refinement_climbs_the_sum_with_the_prior_in_it(smoke_model_workspace):
+    """With the silhouette refinement each hypothesis's score is features + prior + weight × silhouette at its
+    refined pose: the prior is inside the sum the pattern search climbs, not added after it."""
+    from meshpose.inference.gather import feature_map_scorer
+    from meshpose.inference.silhouette import silhouette_agreement
+
+    base = PoseEstimator.load(smoke_model_workspace, SearchSettings(refine_steps=5, silhouette_refine_iterations=2),
+                              grid=COARSE)
+    high = replace(base.model, photo_rotations=_poses([79.0, 80.0, 81.0], np.random.default_rng(3)))
+    on = PoseEstimator(high, base.search.model_copy(update={"elevation_prior_weight": 2.0,
+                                                            "elevation_prior_sigmas": 0.1}), base.grid)
+    S = on.camera.image_size
+    crops = np.random.default_rng(5).integers(0, 255, (1, S, S, 3), dtype=np.uint8)
+    mask = np.zeros((S, S), bool)
+    mask[S // 4: 3 * S // 4, S // 8: 7 * S // 8] = True
+    fmap = on.model.feature_maps(crops)
+    hyps = on.estimate_maps(fmap, 3, [mask])[0]
+    R = np.stack([h.rotation for h in hyps])
+    scorer = feature_map_scorer(fmap[0], on.model.vertices, on.features, on.camera, None, 0.0)
+    expected = np.asarray(scorer(R), np.float64).reshape(-1) + on.prior(R) + \
+        on.search.silhouette_weight * silhouette_agreement(on.model.hulls, R, mask, on.camera)
+    np.testing.assert_allclose([h.score for h in hyps], expected, rtol=1e-5, atol=1e-5)
