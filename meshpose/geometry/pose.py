@@ -21,6 +21,7 @@ __all__ = [
     "rot_z",
     "pascal_pose_to_rotmat",
     "rotmat_to_pascal_pose",
+    "rotmat_to_elevation",
     "canonical_pascal_angles",
     "pascal_pose_to_camera_center",
     "pascal_pose_to_extrinsics",
@@ -75,7 +76,7 @@ def rotmat_to_pascal_pose(R) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """
     R = _float(R)
     # The third row of R is the unit camera centre C/d; the third column is Rz(θ)·(0, cos e, sin e).
-    e = np.arcsin(np.clip(R[..., 2, 2], -1.0, 1.0))
+    e = rotmat_to_elevation(R)
     cos_e = np.sqrt(R[..., 2, 0] ** 2 + R[..., 2, 1] ** 2)
     pole = cos_e < 1e-6
     a = np.where(pole, 0.0, np.arctan2(R[..., 2, 0], -R[..., 2, 1]))
@@ -84,6 +85,13 @@ def rotmat_to_pascal_pose(R) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     a = np.where(a >= 2 * np.pi, a - 2 * np.pi, a)  # np.mod rounds tiny negatives up to exactly 2π
     t = np.where(t <= -np.pi, t + 2 * np.pi, t)  # arctan2(−0, −1) = −π: keep the range half-open (−π, π]
     return a.astype(R.dtype), e.astype(R.dtype), t.astype(R.dtype)
+
+
+def rotmat_to_elevation(R) -> np.ndarray:
+    """(..., 3, 3) world→camera rotations → (...,) the camera's PASCAL3D+ elevation above the world's xy plane,
+    radians in [−π/2, π/2] (float32 for float32 input, else float64): the camera centre is ``d · R[2, :]``, so
+    e = arcsin(R₃₃). The elevation of :func:`rotmat_to_pascal_pose`, without its azimuth and theta."""
+    return np.arcsin(np.clip(_float(R)[..., 2, 2], -1.0, 1.0))
 
 
 def canonical_pascal_angles(angles) -> np.ndarray:

@@ -29,14 +29,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ElevationPrior", "camera_elevations"]
+from meshpose.geometry.pose import rotmat_to_elevation
 
-
-def camera_elevations(rotations: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) model frame → camera rotations → (...,) float64 the camera's elevation above the frame's xy
-    plane, radians in [−π/2, π/2] (the PASCAL3D+ elevation of ``meshpose.geometry.pose.rotmat_to_pascal_pose``:
-    the camera centre is ``distance · R[2, :]``)."""
-    return np.arcsin(np.clip(np.asarray(rotations, np.float64)[..., 2, 2], -1.0, 1.0))
+__all__ = ["ElevationPrior"]
 
 
 @dataclass(frozen=True)
@@ -59,12 +54,12 @@ class ElevationPrior:
         photos (the search then runs without it)."""
         if weight <= 0 or photo_rotations is None or len(photo_rotations) < 2:
             return None
-        e = camera_elevations(photo_rotations)
+        e = rotmat_to_elevation(np.asarray(photo_rotations, np.float64))
         half = sigmas * float(e.std())
         return cls(float(e.mean() - half), float(e.mean() + half), float(weight))
 
     def __call__(self, rotations: np.ndarray) -> np.ndarray:
         """(n, 3, 3) model frame → camera → (n,) float64 ≤ 0, the score each pose's elevation adds."""
-        e = camera_elevations(np.asarray(rotations, np.float64).reshape(-1, 3, 3))
+        e = rotmat_to_elevation(np.asarray(rotations, np.float64).reshape(-1, 3, 3))
         outside = np.maximum(0.0, np.maximum(self.low - e, e - self.high))
         return -self.weight * outside

@@ -8,8 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from meshpose.geometry.pose import pascal_pose_to_rotmat, rotmat_to_pascal_pose
-from meshpose.inference.elevation_prior import ElevationPrior, camera_elevations
+from meshpose.geometry.pose import pascal_pose_to_rotmat, rotmat_to_elevation
+from meshpose.inference.elevation_prior import ElevationPrior
 from meshpose.inference.predictor import PoseEstimator, SearchSettings
 from schemas.merge import AlignmentRow
 from schemas.parquet import read_rows
@@ -26,8 +26,8 @@ def _poses(elevations_deg, rng) -> np.ndarray:
 
 def test_camera_elevation_is_the_pascal_elevation():
     rng = np.random.default_rng(0)
-    R = _poses(rng.uniform(-89, 89, 50), rng)
-    np.testing.assert_allclose(camera_elevations(R), rotmat_to_pascal_pose(R)[1], atol=1e-12)
+    elevations = rng.uniform(-89, 89, 50)
+    np.testing.assert_allclose(rotmat_to_elevation(_poses(elevations, rng)), np.radians(elevations), atol=1e-12)
 
 
 def test_the_band_is_the_photos_mean_elevation_plus_minus_k_standard_deviations():
