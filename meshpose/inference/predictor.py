@@ -456,8 +456,7 @@ class PoseEstimator:
             scorer = feature_map_scorer(fmap, self.model.vertices, self.features, self.camera, self.search_clutter,
                                         self.search.background_weight)
             prior = self.prior
-            score = scorer if prior is None else \
-                (lambda R: np.asarray(to_numpy(scorer(R)), np.float64).reshape(-1) + prior(R))
+            score = scorer if prior is None else (lambda R: to_numpy(scorer(R)) + prior(R))
             return refined_by_silhouette(hypotheses, score, self.model.hulls, mask, self.camera,
                                          self.search.silhouette_weight, self.search.silhouette_refine_iterations)
 
