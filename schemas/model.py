@@ -26,16 +26,16 @@ def write_optional_files(folder: str | Path, hulls: list | None, photo_rotations
     from schemas.merge import write_category_hull, write_photo_poses
 
     folder = Path(folder)
+    has_hulls = bool(hulls) and any(len(h) for h in hulls)
+    has_photos = photo_rotations is not None and len(photo_rotations) > 0
     written = []
-    for path, part, write in ((folder / HULL_FILE, hulls if hulls and any(len(h) for h in hulls) else None,
-                               write_category_hull),
-                              (folder / PHOTO_POSES_FILE, photo_rotations if photo_rotations is not None
-                               and len(photo_rotations) else None, write_photo_poses)):
-        if part is None:
-            path.unlink(missing_ok=True)
-        else:
+    for path, given, write, part in ((folder / HULL_FILE, has_hulls, write_category_hull, hulls),
+                                     (folder / PHOTO_POSES_FILE, has_photos, write_photo_poses, photo_rotations)):
+        if given:
             write(path, part)
             written.append(path)
+        else:
+            path.unlink(missing_ok=True)
     return written
 
 
