@@ -111,6 +111,7 @@ train:
   visibility_render: image
   inplane_aug_deg: 15.0
   color_jitter: 0.0
+  input_tone: linear
   background_aug: 0.0
   background_textures: 256
   view_check: none

@@ -17,6 +17,7 @@ ENCODER_FILE = "encoder.pt"
 MESH_FILE = "category_mesh.npz"
 HULL_FILE = "category_hull.npz"  # optional: the instances' carved hulls, for the search's silhouette term
 PHOTO_POSES_FILE = "photo_poses.npz"  # optional: the training photos' cameras, for the search's elevation prior
+InputTone = Literal["linear", "log"]  # the encoder's input tone (meshpose.model.encoder.tone_mapped)
 
 
 def write_optional_files(folder: str | Path, hulls: list | None, photo_rotations) -> list[Path]:
@@ -60,6 +61,8 @@ class ModelSettings(BaseModel):
     proxy_height: float = Field(default=1.0, gt=0, le=1, description="z semi-axis of the mesh over its radius "
                                                                      "(1 = the sphere)")
     category: str | None = Field(default=None, description="object category the model was trained on")
+    input_tone: InputTone = Field(default="linear", description="the encoder's input tone: 'linear' (the paper) "
+                                                                "or 'log' (meshpose.model.encoder.tone_mapped)")
     frame: Literal["instance", "learned", "object"] = Field(
         default="learned", description="the frame its mesh lives in: 'instance' (train: one frame per instance), "
                                        "'learned' (merge: the anchor instance's frame, aligned to an object frame "

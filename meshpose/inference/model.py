@@ -99,7 +99,7 @@ def load_encoder(path: Path, device: str | torch.device = "cpu") -> tuple[torch.
     state, settings_json = read_checkpoint(path, "encoder")
     try:
         settings = ModelSettings.model_validate_json(settings_json)
-        encoder = build_encoder(settings.encoder, d=settings.d, stride=settings.stride)
+        encoder = build_encoder(settings.encoder, d=settings.d, stride=settings.stride, tone=settings.input_tone)
         encoder.load_state_dict(state, strict=True)
     except Exception as exc:
         raise ArtifactError(f"{path}: not a valid encoder checkpoint ({exc})") from exc

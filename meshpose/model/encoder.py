@@ -5,25 +5,47 @@ upsampled 2× (bilinear), concatenated with the backbone output of the same stri
 conv3×3-BN-ReLU ×2, down to stride 8 (skips at 16, 8) or stride 4 (skips at 16, 8, 4). A 1×1 conv (a per-cell
 Linear) maps to ``d`` channels and the result is L2-normalised over channels.
 
-Input: images (B, 3, S, S) float in [0, 1], RGB; the ImageNet normalisation happens inside.
+Input: images (B, 3, S, S) float in [0, 1], RGB; the input tone (:func:`tone_mapped`) and the ImageNet
+normalisation happen inside, so every caller — training, the search, the ONNX export — feeds the same thing.
 Output: (B, d, S/stride, S/stride) float32, unit norm over d (sizes round up when S is not a multiple of 32).
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
+from typing import get_args
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from meshpose.model.resnet import RESNET_BUILDERS, ResNet
+from schemas.model import InputTone
 
-__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "DoubleConv", "MeshPoseEncoder", "build_encoder", "load_backbone_weights"]
+__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "INPUT_TONES", "InputTone", "DoubleConv", "MeshPoseEncoder",
+           "build_encoder", "load_backbone_weights", "tone_mapped"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 _MIN_DECODER_WIDTH = 32
+INPUT_TONES: tuple[str, ...] = get_args(InputTone)
+# The log tone's floor: 0.05 of full scale (13 of 255 grey levels) bounds the gain on the darkest pixels at
+# 1/(0.05·ln 21) ≈ 6.6× that of linear, so sensor noise in black paint is not blown up without limit.
+LOG_TONE_FLOOR = 0.05
+
+
+def tone_mapped(images: torch.Tensor, tone: InputTone) -> torch.Tensor:
+    """(B, 3, S, S) float [0, 1] → the same shape in [0, 1], per pixel and channel.
+
+    'linear': unchanged. 'log': ln(1 + x/ε)/ln(1 + 1/ε) with ε = :data:`LOG_TONE_FLOOR`: a pixel's value is its
+    albedo times its shading, so in log units the shading's contrast (the lit roof against the dark sides) is
+    nearly the same on black paint as on white, where linear units shrink it with the albedo."""
+    if tone == "linear":
+        return images
+    if tone == "log":
+        return torch.log1p(images / LOG_TONE_FLOOR) / math.log1p(1.0 / LOG_TONE_FLOOR)
+    raise ValueError(f"input tone must be one of {INPUT_TONES}, got {tone!r}")
 
 
 class DoubleConv(nn.Sequential):
@@ -45,16 +67,19 @@ class MeshPoseEncoder(nn.Module):
 
     Attributes:
         name: backbone name ('resnet18' | 'resnet50' | 'resnet_tiny').
+        tone: the input tone applied before the ImageNet normalisation (:func:`tone_mapped`).
         out_dim: d, channels of the output.
         stride: output stride in image pixels (4 or 8).
         backbone: the :class:`~meshpose.model.resnet.ResNet` (torchvision parameter names, no ``fc``).
     """
 
-    def __init__(self, backbone: ResNet, name: str, d: int = 128, stride: int = 8):
+    def __init__(self, backbone: ResNet, name: str, d: int = 128, stride: int = 8, tone: InputTone = "linear"):
         super().__init__()
         if stride not in (4, 8):
             raise ValueError(f"stride must be 4 or 8, got {stride}")
-        self.name, self.out_dim, self.stride = name, int(d), int(stride)
+        if tone not in INPUT_TONES:
+            raise ValueError(f"input tone must be one of {INPUT_TONES}, got {tone!r}")
+        self.name, self.out_dim, self.stride, self.tone = name, int(d), int(stride), tone
         self.backbone = backbone
         self.register_buffer("pixel_mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("pixel_std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
@@ -74,7 +99,7 @@ class MeshPoseEncoder(nn.Module):
         """images (B, 3, S, S) float in [0, 1] → features (B, d, ⌈S/stride⌉, ⌈S/stride⌉), unit norm over d."""
         if images.dim() != 4 or images.shape[1] != 3:
             raise ValueError(f"images must be (B, 3, S, S), got {tuple(images.shape)}")
-        x = (images - self.pixel_mean) / self.pixel_std
+        x = (tone_mapped(images, self.tone) - self.pixel_mean) / self.pixel_std
         c1, c2, c3, c4 = self.backbone.forward_features(x)
         y = self.lateral(c4)
         for block, skip in zip(self.up_blocks, (c3, c2, c1)[: len(self.up_blocks)], strict=True):
@@ -131,7 +156,8 @@ def load_backbone_weights(backbone: ResNet, path: str | Path) -> None:
     backbone.load_state_dict(state, strict=True)
 
 
-def build_encoder(name: str, d: int = 128, stride: int = 8, weights: str | Path | None = None) -> MeshPoseEncoder:
+def build_encoder(name: str, d: int = 128, stride: int = 8, weights: str | Path | None = None,
+                  tone: InputTone = "linear") -> MeshPoseEncoder:
     """Build Φ.
 
     Args:
@@ -140,6 +166,7 @@ def build_encoder(name: str, d: int = 128, stride: int = 8, weights: str | Path 
         stride: output stride, 8 (default) or 4 (for images ≤ 128 px).
         weights: optional path to a torchvision ImageNet state dict for the backbone (see
             :func:`load_backbone_weights`); the decoder and head always start random.
+        tone: the input tone (:func:`tone_mapped`); 'linear' = the paper's input.
     Returns:
         :class:`MeshPoseEncoder` mapping (B, 3, S, S) in [0, 1] → (B, d, S/stride, S/stride), unit norm over d.
     """
@@ -148,4 +175,4 @@ def build_encoder(name: str, d: int = 128, stride: int = 8, weights: str | Path 
     backbone = RESNET_BUILDERS[name](include_fc=False)
     if weights is not None:
         load_backbone_weights(backbone, weights)
-    return MeshPoseEncoder(backbone, name=name, d=d, stride=stride)
+    return MeshPoseEncoder(backbone, name=name, d=d, stride=stride, tone=tone)

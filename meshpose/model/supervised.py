@@ -21,6 +21,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
 from meshpose.geometry.pose import pascal_pose_to_rotmat, rotmat_to_pascal_pose
+from meshpose.model.encoder import tone_mapped
 
 __all__ = ["ClassifierSettings", "AngleBins", "angle_bins", "angle_labels", "PoseClassifier", "train_supervised",
            "ClassifierHypothesis", "predict_supervised", "save_classifier", "load_classifier"]
@@ -92,18 +93,19 @@ def angle_bins(settings: ClassifierSettings) -> dict[str, AngleBins]:
 class PoseClassifier(nn.Module):
     """The encoder's backbone, global average pooling of its deepest stage, one linear head per angle.
 
-    Input (B, 3, S, S) float in [0, 1]; output {name: (B, classes) logits} for azimuth, elevation, theta."""
+    Input (B, 3, S, S) float in [0, 1], toned like the encoder's (``encoder.tone``); output {name: (B, classes)
+    logits} for azimuth, elevation, theta."""
 
     def __init__(self, encoder: nn.Module, classes: dict[str, int]):
         super().__init__()
-        self.backbone = encoder.backbone
+        self.backbone, self.tone = encoder.backbone, encoder.tone
         self.register_buffer("pixel_mean", encoder.pixel_mean.clone(), persistent=False)
         self.register_buffer("pixel_std", encoder.pixel_std.clone(), persistent=False)
         width = self.backbone.stage_channels[-1]
         self.heads = nn.ModuleDict({name: nn.Linear(width, n) for name, n in classes.items()})
 
     def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
-        x = (images - self.pixel_mean) / self.pixel_std
+        x = (tone_mapped(images, self.tone) - self.pixel_mean) / self.pixel_std
         pooled = self.backbone.forward_features(x)[-1].mean(dim=(2, 3))
         return {name: head(pooled) for name, head in self.heads.items()}
 
@@ -132,7 +134,7 @@ def train_supervised(images: np.ndarray, rotations: np.ndarray, config, settings
         torch.manual_seed(config.seed)
         gen = torch.Generator().manual_seed(config.seed)
         encoder = build_encoder(config.encoder, d=config.d, stride=config.resolved_stride(),
-                                weights=config.encoder_weights)
+                                weights=config.encoder_weights, tone=config.input_tone)
         model = PoseClassifier(encoder, {n: b.count for n, b in bins.items()}).to(device)
         optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         n = len(images)
@@ -213,7 +215,7 @@ def save_classifier(path, model: PoseClassifier, settings: ClassifierSettings, e
     from meshpose.checkpoints import write_checkpoint
 
     meta = {"classes": settings.model_dump(mode="json"), "encoder": encoder, "d": int(d), "stride": int(stride),
-            "image_size": int(image_size)}
+            "image_size": int(image_size), "input_tone": model.tone}
     write_checkpoint(path, model, json.dumps(meta, sort_keys=True))
 
 
@@ -230,7 +232,8 @@ def load_classifier(path, device="cpu") -> tuple[PoseClassifier, ClassifierSetti
         meta = json.loads(settings_json)
         settings = ClassifierSettings.model_validate(meta["classes"])
         bins = angle_bins(settings)
-        model = PoseClassifier(build_encoder(meta["encoder"], d=meta["d"], stride=meta["stride"]),
+        model = PoseClassifier(build_encoder(meta["encoder"], d=meta["d"], stride=meta["stride"],
+                                             tone=meta.get("input_tone", "linear")),
                                {n: b.count for n, b in bins.items()})
         model.load_state_dict(state, strict=True)
     except Exception as exc:

@@ -42,7 +42,7 @@ from meshpose.model.augment import (
 )
 from meshpose.model.backgrounds import BackgroundAugmenter
 from meshpose.model.camera import DEFAULT_DISTANCE, VirtualCamera, default_feature_stride
-from meshpose.model.encoder import MeshPoseEncoder, build_encoder
+from meshpose.model.encoder import InputTone, MeshPoseEncoder, build_encoder
 from meshpose.model.losses import ClutterBank, background_loss, contrastive_vertex_loss, sample_clutter_features
 from meshpose.model.neural_mesh import (
     NeuralMeshBank,
@@ -117,6 +117,10 @@ class TrainConfig(BaseModel):
         "image", description="Resolution of the depth map rendered (once per view) for the visibility test.")
     inplane_aug_deg: float = Field(15.0, ge=0, le=180, description="In-plane rotation augmentation range (±deg).")
     color_jitter: float = Field(0.0, ge=0, le=1, description="Brightness/contrast/colour jitter strength (0 = off).")
+    input_tone: InputTone = Field(
+        "linear", description="The encoder's input tone (meshpose.model.encoder.tone_mapped), kept in its checkpoint: "
+                              "'linear' = the paper; 'log' = log units, in which shading shows as much on black "
+                              "paint as on white.")
     background_aug: float = Field(
         0.0, ge=0, le=1, description="Probability that a view is composited over a random procedural texture "
                                      "(meshpose.model.backgrounds); 0 = the paper's white views.")
@@ -190,7 +194,8 @@ class TrainResult:
                              image_size=int(cam.image_size), focal_px=float(cam.focal_px),
                              distance=float(cam.distance), icosphere_radius=config.icosphere_radius,
                              icosphere_subdivisions=config.icosphere_subdivisions,
-                             proxy_height=config.proxy_height, category=category, frame=frame)
+                             proxy_height=config.proxy_height, input_tone=self.encoder.tone, category=category,
+                             frame=frame)
 
 
 def resolve_device(device: str) -> torch.device:
@@ -313,7 +318,7 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
     gen = torch.Generator().manual_seed(config.seed)
     if encoder is None:
         encoder = build_encoder(config.encoder, d=config.d, stride=config.resolved_stride(),
-                                weights=config.encoder_weights)
+                                weights=config.encoder_weights, tone=config.input_tone)
     # channels-last convolutions are about 20 % faster on the CPU (oneDNN), and no slower on a GPU
     encoder = encoder.to(device).to(memory_format=torch.channels_last)
     camera = make_camera(config, stride=encoder.stride)

@@ -116,3 +116,25 @@ def test_a_broken_folder_names_its_file(exported, tmp_path):
     (broken / ESTIMATOR_MANIFEST).write_text("{")
     with pytest.raises(ArtifactError, match=ESTIMATOR_MANIFEST):
         PoseEstimator.load(broken)
+
+
+def test_a_log_tone_encoder_exports_with_its_tone(smoke_model_workspace, tmp_path):
+    import shutil
+
+    from meshpose.inference.model import load_category_model, load_encoder, save_encoder
+    from meshpose.model.encoder import build_encoder
+
+    folder = tmp_path / "model"
+    shutil.copytree(smoke_model_workspace / "artifacts" / "merge", folder)
+    encoder, settings = load_encoder(folder / "encoder.pt")
+    toned = build_encoder(settings.encoder, d=settings.d, stride=settings.stride, tone="log")
+    toned.load_state_dict(encoder.state_dict())
+    save_encoder(folder / "encoder.pt", toned, settings.model_copy(update={"input_tone": "log"}))
+    target = tmp_path / "exported"
+    export_estimator(folder, target)
+    S = settings.image_size
+    crops = np.random.default_rng(1).integers(0, 256, (2, S, S, 3), dtype=np.uint8)
+    torch_maps = load_category_model(folder).feature_maps(crops).numpy()
+    np.testing.assert_allclose(load_exported_model(target).feature_maps(crops), torch_maps, atol=1e-4)
+    linear_maps = load_category_model(smoke_model_workspace / "artifacts" / "merge").feature_maps(crops).numpy()
+    assert np.abs(torch_maps - linear_maps).max() > 1e-2  # the tone changed the features

@@ -81,6 +81,13 @@ def test_continues_training_a_given_encoder_and_bank():
     assert second.encoder is first.encoder and second.bank is first.bank and second.features.shape == (3, 162, 16)
 
 
+def test_the_input_tone_reaches_the_encoder_and_its_settings():
+    result = small_run(input_tone="log", epochs=1)
+    assert result.encoder.tone == "log"
+    assert result.model_settings(TrainConfig(), "car", "instance").input_tone == "log"  # the encoder's, not a config's
+    assert small_run(epochs=1).encoder.tone == "linear"
+
+
 def test_rejects_bad_inputs():
     images = np.zeros((2, 32, 32, 3), np.uint8)
     R = toy_poses(2, 0)
