@@ -147,6 +147,7 @@ evaluate:
   elevation_prior_weight: 3.0
   elevation_prior_sigmas: 1.5
   box_centre_shifts_px: [-6.0, -3.0, 0.0, 3.0, 6.0]
+  box_pose_recrops: 0
   protocols: [zero_annotation, upper_bound]
   crop: known
   alignment: yaw

@@ -54,7 +54,7 @@ from meshpose.inference.locate import (
     locate_object,
 )
 from meshpose.inference.search import PoseHypothesis
-from meshpose.inference.silhouette import refined_by_silhouette, rescored_by_silhouette
+from meshpose.inference.silhouette import hull_box, refined_by_silhouette, rescored_by_silhouette
 from schemas.io import ArtifactError
 from schemas.model import is_model_folder
 
@@ -73,6 +73,8 @@ CATEGORY_HALF_EXTENTS: dict[str, tuple[float, float, float]] = {
     "bus": (0.13, 0.5, 0.18),
     "aeroplane": (0.41, 0.5, 0.13),
 }
+# the fits a pose-fitted box crop may take (a hypothesis far off the truth can project its hulls to any size)
+POSE_FITTED_FITS = (0.3, 1.2)
 
 
 def check_degree_grid(v: tuple[float, float, float], limit: float | None = None) -> tuple[float, float, float]:
@@ -142,6 +144,14 @@ class SearchSettings(BaseModel):
                     "(virtual-camera pixels; the object's origin need not project to its box's centre) and the crop "
                     "whose best hypothesis scores highest is kept (chosen on the validation split, BENCHMARKS.md "
                     "'a centre search for box crops'); [] = the box's centre only")
+
+    box_pose_recrops: int = Field(
+        0, ge=0, le=5, description="box crops (a box or a segmentation): times the crop is made again where the best "
+                                   "hypothesis says the object lies — the box fitted onto the category's hulls "
+                                   "projected at that pose (meshpose.inference.silhouette.hull_box), which puts the "
+                                   "object's origin at the crop's centre at its own scale, as a known crop does — and "
+                                   "searched again there, with the silhouette refinement of known crops; needs "
+                                   "hulls; 0 = off (the fit and centre searches only)")
 
     @field_validator("box_centre_shifts_px")
     @classmethod
@@ -371,6 +381,11 @@ class PoseEstimator:
             _, shifted, shifted_hyps = self._best_crop(rgb, box_px, mask, tries, top_k)
             if shifted_hyps and (not hyps or shifted_hyps[0].score > hyps[0].score):
                 transform, hyps = shifted, shifted_hyps
+        for _ in range(self.search.box_pose_recrops if self.model.hulls else 0):
+            fitted = self._pose_fitted(hyps[0].rotation, box_px) if hyps else None
+            if fitted is None:
+                break
+            fit, transform, hyps = self._best_crop(rgb, box_px, mask, [fitted], top_k, refine=True)
         info = CropInfo(box_px, located_by, transform, self.camera, rgb.shape[:2], mask, fit=fit)
         A = self.alignment if alignment is None else check_rotation(alignment)
         if A is not None:
@@ -378,17 +393,32 @@ class PoseEstimator:
         return Prediction(hyps, info, rgb)
 
     def _best_crop(self, rgb: np.ndarray, box_px: Box, mask: np.ndarray | None,
-                   tries: list[tuple[float, tuple[float, float]]], top_k: int):
+                   tries: list[tuple[float, tuple[float, float]]], top_k: int, refine: bool = False):
         """Of the crops of ``box_px`` made with each (fit, centre shift in crop pixels) of ``tries``, the one whose
         best hypothesis scores highest: (its fit, its original → crop transform, its hypotheses). The silhouette
-        refinement is left out: a box crop's centre and scale are guesses, and the hulls' outline fitted to a mask
-        a few pixels off tilts the pose (BENCHMARKS.md, "a silhouette refinement": box crops lose with it)."""
+        refinement is left out unless ``refine``: a box crop's centre and scale are guesses, and the hulls' outline
+        fitted to a mask a few pixels off tilts the pose (BENCHMARKS.md, "a silhouette refinement": box crops lose
+        with it); a pose-fitted crop (``box_pose_recrops``) is refined."""
         candidates = [crop_object(rgb, box_px, self.camera, fit, shift) for fit, shift in tries]
         crop_masks = None if mask is None else \
             np.stack([warp_mask(mask, transform, self.camera.image_size) for _, transform in candidates])
-        per_crop = self.estimate_crops(np.stack([crop for crop, _ in candidates]), top_k, crop_masks, refine=False)
+        per_crop = self.estimate_crops(np.stack([crop for crop, _ in candidates]), top_k, crop_masks, refine=refine)
         best = max(range(len(per_crop)), key=lambda i: per_crop[i][0].score if per_crop[i] else -np.inf)
         return tries[best][0], candidates[best][1], per_crop[best]
+
+    def _pose_fitted(self, rotation: np.ndarray, box_px: Box) -> tuple[float, tuple[float, float]] | None:
+        """The (fit, centre shift) of :func:`crop_object` that lays ``box_px`` (the object's box in the photo) onto
+        the box the hulls project to at ``rotation`` (:func:`hull_box`): its centre onto theirs, its size onto
+        theirs in the geometric mean of width and height; None when the hulls project to no box."""
+        target = hull_box(self.model.hulls, rotation, self.camera)
+        if target is None:
+            return None
+        u0, v0, u1, v1 = target
+        x0, y0, x1, y1 = box_px
+        scale = float(np.sqrt(max(u1 - u0, 1.0) * max(v1 - v0, 1.0) / (max(x1 - x0, 1.0) * max(y1 - y0, 1.0))))
+        S = self.camera.image_size
+        fit = float(np.clip(scale * max(x1 - x0, y1 - y0) / S, *POSE_FITTED_FITS))
+        return fit, (S / 2.0 - (u0 + u1) / 2.0, S / 2.0 - (v0 + v1) / 2.0)
 
     def align(self, image, azimuth_deg: float, elevation_deg: float, theta_deg: float, box: Box | None = None,
               kind: AlignmentKind | None = None) -> Alignment:

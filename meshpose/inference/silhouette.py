@@ -29,12 +29,12 @@ import cv2
 import numpy as np
 
 from meshpose.arrays import to_numpy
-from meshpose.geometry.pose import rotmat_to_pascal_pose
+from meshpose.geometry.pose import project_points, rotmat_to_pascal_pose
 from meshpose.inference.refine import exp_so3
 from meshpose.inference.search import distinct_hypotheses
 
-__all__ = ["DEFAULT_CELLS", "mask_cells", "hull_silhouettes", "silhouette_agreement", "rescored_by_silhouette",
-           "refined_by_silhouette"]
+__all__ = ["DEFAULT_CELLS", "mask_cells", "hull_silhouettes", "hull_box", "silhouette_agreement",
+           "rescored_by_silhouette", "refined_by_silhouette"]
 
 DEFAULT_CELLS = 48  # the grid side the weight was chosen at (BENCHMARKS.md, "a silhouette term")
 # the pattern search's directions: ± each camera axis as a rotation vector (the 26 of the cube scored no better on
@@ -58,6 +58,23 @@ def hull_silhouettes(points: np.ndarray, rotations: np.ndarray, camera, cells: i
         (n, cells, cells) bool.
     """
     return _silhouettes([points], rotations, camera, cells)[:, 0].reshape(-1, cells, cells)
+
+
+def hull_box(hulls: Sequence[np.ndarray], rotation: np.ndarray, camera) -> tuple[float, float, float, float] | None:
+    """Where the object's box lies in the virtual camera's image when it is seen at ``rotation`` (model frame →
+    camera, (3, 3)): per side, the median over ``hulls`` (H arrays (P_i, 3), the model's frame, object units) of
+    each hull's projected extent, (u0, v0, u1, v1) float pixels of the S × S image (the object's origin at its
+    centre, ``x_cam = R·X + (0, 0, −D)``); None when no hull has points."""
+    hulls = [np.asarray(h, np.float64).reshape(-1, 3) for h in hulls if len(h)]
+    if not hulls:
+        return None
+    S = float(camera.image_size)
+    boxes = []
+    for points in hulls:
+        uv, _ = project_points(points, np.asarray(rotation, np.float64), np.array([0.0, 0.0, -camera.distance]),
+                               camera.focal_px, np.array([S / 2.0, S / 2.0]))
+        boxes.append(np.concatenate([uv.min(0), uv.max(0)]))
+    return tuple(float(x) for x in np.median(np.stack(boxes), axis=0))
 
 
 def _silhouettes(hulls: Sequence[np.ndarray], rotations: np.ndarray, camera, cells: int) -> np.ndarray:

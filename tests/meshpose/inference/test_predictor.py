@@ -248,6 +248,46 @@ def test_centre_shifts_keep_the_shifted_crop_only_when_it_scores_higher(workspac
     assert calls == [1]
 
 
+def test_a_pose_fitted_recrop_lays_the_box_onto_the_hulls_at_the_best_pose(workspace, test_rows, monkeypatch):
+    """box_pose_recrops: after the fit and centre searches, the crop is made again so the box's centre lands on the
+    centre of the hulls' box projected at the best hypothesis, at the geometric mean of their sizes, and searched
+    there with the silhouette refinement; 0 leaves the crop of the searches."""
+    from meshpose.inference import predictor
+    from meshpose.inference.predictor import SearchSettings
+
+    search = SearchSettings(box_centre_shifts_px=(0.0,), refine_steps=5, box_pose_recrops=1)
+    estimator = PoseEstimator.load(workspace, search, grid=COARSE, crop_fit=(0.7, 0.8))
+    assert estimator.model.hulls
+    real_box, real_crops = predictor.hull_box, PoseEstimator.estimate_crops
+    targets, refines = [], []
+
+    def spied_box(hulls, rotation, camera):
+        targets.append(real_box(hulls, rotation, camera))
+        return targets[-1]
+
+    def spied_crops(self, crops, top_k=3, masks=None, refine=True):
+        refines.append((len(crops), refine))
+        return real_crops(self, crops, top_k, masks, refine)
+
+    monkeypatch.setattr(predictor, "hull_box", spied_box)
+    monkeypatch.setattr(PoseEstimator, "estimate_crops", spied_crops)
+    image = cv2.cvtColor(cv2.imread(str(workspace / test_rows[0].path)), cv2.COLOR_BGR2RGB)
+    pred = estimator.estimate(image)
+    assert refines == [(2, False), (1, True)] and len(targets) == 1
+    u0, v0, u1, v1 = targets[0]
+    x0, y0, x1, y1 = pred.crop.box
+    np.testing.assert_allclose(pred.crop.transform.apply([(x0 + x1) / 2, (y0 + y1) / 2]),
+                               [(u0 + u1) / 2, (v0 + v1) / 2], atol=1e-6)
+    assert pred.crop.transform.scale == pytest.approx(np.sqrt((u1 - u0) * (v1 - v0) / ((x1 - x0) * (y1 - y0))))
+    S = estimator.camera.image_size
+    assert pred.crop.fit == pytest.approx(pred.crop.transform.scale * max(x1 - x0, y1 - y0) / S)
+
+    refines.clear()
+    off = PoseEstimator(estimator.model, search.model_copy(update={"box_pose_recrops": 0}), estimator.grid,
+                        crop_fit=(0.7, 0.8))
+    assert off.estimate(image).crop.fit in (0.7, 0.8) and refines == [(2, False)]
+
+
 # ------------------------------------------------------------------------------------------------ overlay
 def test_overlay_is_drawn_on_the_original_image(estimator, workspace, test_rows):
     pred = estimator.estimate(workspace / test_rows[0].path, top_k=1)

@@ -13,6 +13,7 @@ from meshpose.geometry.views import paper_view_grid_deg
 from meshpose.inference.refine import exp_so3
 from meshpose.inference.search import PoseHypothesis
 from meshpose.inference.silhouette import (
+    hull_box,
     hull_silhouettes,
     mask_cells,
     refined_by_silhouette,
@@ -82,6 +83,19 @@ def test_several_hulls_at_once_agree_as_each_hull_alone(car):
         each.append((sil & target).sum((1, 2)) / (sil | target).sum((1, 2)))
     np.testing.assert_allclose(silhouette_agreement(hulls, poses, masks[3], CAMERA), np.mean(each, 0))
     assert silhouette_agreement([np.zeros((0, 3))], poses, masks[3], CAMERA).tolist() == [0.0, 0.0, 0.0]
+
+
+def test_the_hull_box_is_the_median_hulls_projected_extent():
+    camera = VirtualCamera(image_size=64, focal_px=80.0, distance=4.0)
+    corners = np.array([[x, y, z] for x in (-0.2, 0.2) for y in (-0.5, 0.5) for z in (-0.1, 0.1)])
+    hulls = [corners * k for k in (1.0, 3.0, 2.0)] + [np.zeros((0, 3))]
+    near = 4.0 - 0.2  # the median hull's corners nearest the camera (z = +0.2 at identity) are the outermost
+    expected = (32 - 80 * 0.4 / near, 32 - 80 * 1.0 / near, 32 + 80 * 0.4 / near, 32 + 80 * 1.0 / near)
+    np.testing.assert_allclose(hull_box(hulls, np.eye(3), camera), expected)
+    turned = hull_box(hulls, rot_x(np.pi / 2), camera)  # a quarter turn about x: the length (±1.0) is depth now
+    np.testing.assert_allclose(turned[2] - turned[0], 2 * 80 * 0.4 / (4.0 - 1.0))
+    assert turned[3] - turned[1] < 0.5 * (expected[3] - expected[1])
+    assert hull_box([np.zeros((0, 3))], np.eye(3), camera) is None
 
 
 def test_mask_cells_keep_the_cells_more_than_half_covered():
