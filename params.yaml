@@ -110,6 +110,7 @@ train:
   visibility_tau: 0.05
   visibility_render: image
   inplane_aug_deg: 15.0
+  zoom_aug: 0.0
   color_jitter: 0.0
   input_tone: linear
   background_aug: 0.0

@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from meshpose.geometry.torch_pose import rot_z_t
 
 __all__ = ["augment_views", "rotate_images", "rotate_masks", "compose_inplane_rotation", "rotate_pixels",
-           "random_inplane_angles", "color_jitter", "resize_images", "images_to_tensor"]
+           "random_inplane_angles", "random_zooms", "zoomed_uv", "color_jitter", "resize_images", "images_to_tensor"]
 
 
 def _inverse_affine(angles: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
@@ -85,6 +85,23 @@ def random_inplane_angles(n: int, max_deg: float, generator: torch.Generator | N
     return (torch.rand(n, generator=generator) * 2.0 - 1.0) * math.radians(max_deg)
 
 
+def random_zooms(n: int, max_zoom: float, generator: torch.Generator | None = None) -> torch.Tensor | None:
+    """(n,) zoom factors log-uniform in [1/(1 + max_zoom), 1 + max_zoom] (CPU float32), or None when max_zoom is 0."""
+    if max_zoom <= 0:
+        return None
+    half = math.log1p(max_zoom)
+    return torch.exp((torch.rand(n, generator=generator) * 2.0 - 1.0) * half)
+
+
+def zoomed_uv(uv: torch.Tensor, zooms: torch.Tensor | None, centre: tuple[float, float]) -> torch.Tensor:
+    """(B, K, 2) pixel coordinates moved as a zoom by ``zooms`` (B,) about ``centre`` (the image centre, where
+    :func:`rotate_images` zooms) moves the image under them: centre + z·(uv − centre); unchanged for None."""
+    if zooms is None:
+        return uv
+    c = uv.new_tensor(centre)
+    return c + zooms.to(uv.device, uv.dtype)[:, None, None] * (uv - c)
+
+
 def color_jitter(images: torch.Tensor, strength: float, generator: torch.Generator | None = None) -> torch.Tensor:
     """Per-image brightness/contrast/colour-balance jitter of (B, 3, H, W) [0, 1] images; strength 0 = identity.
 
@@ -126,7 +143,8 @@ def images_to_tensor(images: np.ndarray | torch.Tensor, device=None) -> torch.Te
 
 def augment_views(images: torch.Tensor, R: torch.Tensor, angles: torch.Tensor, color_strength: float = 0.0,
                   generator: torch.Generator | None = None, alpha: torch.Tensor | None = None,
-                  backgrounds: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                  backgrounds: torch.Tensor | None = None, zooms: torch.Tensor | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """The training augmentation of a batch of posed views, labels kept exact.
 
     Args:
@@ -135,21 +153,24 @@ def augment_views(images: torch.Tensor, R: torch.Tensor, angles: torch.Tensor, c
         alpha: optional (B, S, S) float foreground masks of the views (1 = object), rotated with the images.
         backgrounds: optional (B, 3, S, S) float textures composited behind the rotated object (where alpha is
             0, the rotation's uncovered corners included); a white texture (1.0) leaves an image as it was.
+        zooms: optional (B,) zoom factors about the image centre (:func:`random_zooms`); a zoom is not a rotation,
+            so the caller moves the projected vertices with :func:`zoomed_uv` to keep the labels exact.
     Returns:
-        (images', R'): the images rotated counter-clockwise by ``angles`` (white fill), composited over
-        ``backgrounds`` and jittered, and ``R' = Rz(angles)·R`` so that every vertex projects onto its rotated
-        image location.
+        (images', R'): the images rotated counter-clockwise by ``angles`` and zoomed by ``zooms`` (white fill),
+        composited over ``backgrounds`` and jittered, and ``R' = Rz(angles)·R`` so that every vertex projects onto
+        its rotated image location (before the zoom).
     """
     if (alpha is None) != (backgrounds is None):
         raise ValueError("alpha and backgrounds go together")
     angles = angles.to(images.device, images.dtype)
-    rotate = bool((angles != 0).any())
+    scale = None if zooms is None else zooms.to(images.device, images.dtype)
+    rotate = bool((angles != 0).any()) or scale is not None
     if rotate:
-        images = rotate_images(images, angles)
+        images = rotate_images(images, angles, scale=scale)
     if backgrounds is not None:
         alpha = alpha.to(images.device, images.dtype)
         if rotate:
-            alpha = rotate_images(alpha[:, None], angles, fill=0.0)[:, 0]
+            alpha = rotate_images(alpha[:, None], angles, fill=0.0, scale=scale)[:, 0]
         a = alpha[:, None]
         images = a * images + (1.0 - a) * backgrounds.to(images.device, images.dtype)
     images = color_jitter(images, color_strength, generator)

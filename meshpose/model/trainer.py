@@ -37,8 +37,10 @@ from meshpose.model.augment import (
     augment_views,
     images_to_tensor,
     random_inplane_angles,
+    random_zooms,
     resize_images,
     rotate_images,
+    zoomed_uv,
 )
 from meshpose.model.backgrounds import BackgroundAugmenter
 from meshpose.model.camera import DEFAULT_DISTANCE, VirtualCamera, default_feature_stride
@@ -116,6 +118,10 @@ class TrainConfig(BaseModel):
     visibility_render: Literal["image", "feature"] = Field(
         "image", description="Resolution of the depth map rendered (once per view) for the visibility test.")
     inplane_aug_deg: float = Field(15.0, ge=0, le=180, description="In-plane rotation augmentation range (±deg).")
+    zoom_aug: float = Field(
+        0.0, ge=0, le=0.5, description="Zoom augmentation: each view zoomed about its centre by a factor log-uniform "
+                                       "in [1/(1 + z), 1 + z], the projected vertices moved with it (labels exact), "
+                                       "so the features tolerate a box crop's scale error; 0 = off (the paper).")
     color_jitter: float = Field(0.0, ge=0, le=1, description="Brightness/contrast/colour jitter strength (0 = off).")
     input_tone: InputTone = Field(
         "linear", description="The encoder's input tone (meshpose.model.encoder.tone_mapped), kept in its checkpoint: "
@@ -383,18 +389,20 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
         for step, idx in enumerate(batches):
             b = len(idx)
             angles = random_inplane_angles(b, config.inplane_aug_deg, gen).to(device)
+            zooms = random_zooms(b, config.zoom_aug, gen)
             alpha, texture = backgrounds(idx, gen) if backgrounds is not None else (None, None)
             x, R = augment_views(images_to_tensor(images_t[idx], device), rotations_t[idx].to(device), angles,
-                                 config.color_jitter, gen, alpha=alpha, backgrounds=texture)
+                                 config.color_jitter, gen, alpha=alpha, backgrounds=texture, zooms=zooms)
             ids = mesh_ids_t[idx].to(device)
 
             feature_map = encoder(x.contiguous(memory_format=torch.channels_last))
-            uv, _ = camera.project(vertices, R)
+            uv = zoomed_uv(camera.project(vertices, R)[0], zooms, camera.principal)
             if visible_all is not None:
                 visible = visible_all[idx.to(device)] & camera.inside_image(uv)
                 coverage = coverage_all[idx.to(device)].float()
-                if config.inplane_aug_deg > 0:
-                    coverage = rotate_images(coverage[:, None], angles, fill=0.0)[:, 0]
+                if config.inplane_aug_deg > 0 or zooms is not None:
+                    scale = None if zooms is None else zooms.to(device)
+                    coverage = rotate_images(coverage[:, None], angles, fill=0.0, scale=scale)[:, 0]
                 background = coverage <= 1e-3
             else:
                 visible = front_facing_visibility(vertices, R, camera, normals)

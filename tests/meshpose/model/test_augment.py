@@ -13,10 +13,12 @@ from meshpose.model.augment import (
     color_jitter,
     compose_inplane_rotation,
     images_to_tensor,
+    random_zooms,
     resize_images,
     rotate_images,
     rotate_masks,
     rotate_pixels,
+    zoomed_uv,
 )
 from meshpose.model.camera import VirtualCamera
 from meshpose.model.neural_mesh import make_icosphere
@@ -76,6 +78,27 @@ def test_dot_lands_where_the_pixel_formula_says():
     expected = rotate_pixels(torch.tensor([[[45.0, 11.0]]]), angle, S)[0, 0]
     torch.testing.assert_close(centroid, expected, atol=0.15, rtol=0)
     assert torch.allclose(out[0, :, 0, 0], torch.ones(3))  # the uncovered corner is white
+
+
+def test_a_zoomed_view_moves_its_dot_where_zoomed_uv_moves_the_label():
+    img = torch.ones(2, 3, S, S)
+    img[:, :, 10:12, 44:46] = 0.0  # a 2×2 black dot centred at pixel (u, v) = (45, 11)
+    angles, zooms = torch.tensor([0.0, 0.4]), torch.tensor([1.15, 0.9])
+    out, R = augment_views(img, poses(2), angles, zooms=zooms)
+    weight = (1.0 - out[:, 0]).clamp(min=0)
+    vv, uu = torch.meshgrid(torch.arange(S) + 0.5, torch.arange(S) + 0.5, indexing="ij")
+    centroid = torch.stack([(weight * uu).sum((1, 2)), (weight * vv).sum((1, 2))], -1) / weight.sum((1, 2))[:, None]
+    label = zoomed_uv(rotate_pixels(torch.tensor([[[45.0, 11.0]]] * 2), angles, S), zooms, (S / 2, S / 2))[:, 0]
+    torch.testing.assert_close(centroid, label, atol=0.2, rtol=0)
+    torch.testing.assert_close(R, compose_inplane_rotation(poses(2), angles))  # a zoom leaves the rotation
+    assert zoomed_uv(label, None, (S / 2, S / 2)) is label
+
+
+def test_random_zooms_stay_in_their_log_symmetric_range():
+    z = random_zooms(2000, 0.2, torch.Generator().manual_seed(0))
+    assert float(z.min()) >= 1 / 1.2 - 1e-6 and float(z.max()) <= 1.2 + 1e-6
+    assert abs(float(torch.log(z).mean())) < 0.01 and float(z.max()) > 1.18 and float(z.min()) < 1 / 1.18
+    assert random_zooms(5, 0.0) is None
 
 
 def test_matches_opencv_rotation_convention():

@@ -88,6 +88,27 @@ def test_the_input_tone_reaches_the_encoder_and_its_settings():
     assert small_run(epochs=1).encoder.tone == "linear"
 
 
+def test_the_zoom_augmentation_moves_the_labels_with_the_views(monkeypatch):
+    from meshpose.model import trainer
+
+    seen = []
+    real = trainer.zoomed_uv
+
+    def spy(uv, zooms, centre):
+        seen.append(None if zooms is None else zooms.clone())
+        return real(uv, zooms, centre)
+
+    monkeypatch.setattr(trainer, "zoomed_uv", spy)
+    result = small_run(zoom_aug=0.2, epochs=1)
+    assert all(np.isfinite(h["loss"]) for h in result.history)
+    assert seen and all(z is not None and float(z.min()) >= 1 / 1.2 - 1e-6 and float(z.max()) <= 1.2 + 1e-6
+                        for z in seen)
+    assert len({round(float(v), 6) for z in seen for v in z}) > 1
+    seen.clear()
+    small_run(epochs=1)
+    assert seen and all(z is None for z in seen)  # off by default: the paper's views, its random stream
+
+
 def test_rejects_bad_inputs():
     images = np.zeros((2, 32, 32, 3), np.uint8)
     R = toy_poses(2, 0)
