@@ -24,7 +24,7 @@ from meshpose.model.orbit_calibration import view_silhouettes
 from meshpose.model.trainer import TrainConfig, train_with_progress
 from meshpose.model.visual_hull import hulls_by_group
 from schemas.manifest import StageManifest
-from schemas.model import ENCODER_FILE, HULL_FILE, MESH_FILE, PHOTO_POSES_FILE
+from schemas.model import ENCODER_FILE, MESH_FILE, write_optional_files
 from stages.base import (
     BaseConfig,
     StageConfig,
@@ -92,9 +92,10 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     out.mkdir(parents=True, exist_ok=True)
     config = {"base": base.model_dump(), STAGE: cfg.model_dump(), "train": params.get("train", {})}
     result = StageResult()
-    # a disabled or real-data run leaves no old model behind
-    for stale in (out / ENCODER_FILE, out / MESH_FILE, out / HULL_FILE, out / PHOTO_POSES_FILE):
+    # a disabled or real-data run leaves no old model behind (write_optional_files removes the optional files)
+    for stale in (out / ENCODER_FILE, out / MESH_FILE):
         stale.unlink(missing_ok=True)
+    write_optional_files(out, None, None)
     if not cfg.enabled or not has_hidden_shapes(ws):
         result.counts = {"trained": 0}
         return finish_stage(ws, STAGE, config, result, started)
