@@ -124,7 +124,8 @@ class SearchSettings(BaseModel):
                              "rescoring, on the features' score + silhouette_weight · the silhouette term "
                              "(meshpose.inference.silhouette.refined_by_silhouette; chosen on the validation split, "
                              "BENCHMARKS.md 'a silhouette refinement'); box crops (a box or a segmentation: "
-                             "pipeline predict, evaluate.crop=segment) are not refined, they lost with it; 0 = off")
+                             "pipeline predict, evaluate.crop=segment) are not refined, they lost with it (except "
+                             "the crop box_pose_recrops makes); 0 = off")
     elevation_prior_weight: float = Field(
         3.0, ge=0, description="weight (score per radian) of the elevation prior added to each top-k hypothesis's "
                                "score before the silhouette rescoring, and inside its refinement: minus the angle by "
@@ -144,7 +145,6 @@ class SearchSettings(BaseModel):
                     "(virtual-camera pixels; the object's origin need not project to its box's centre) and the crop "
                     "whose best hypothesis scores highest is kept (chosen on the validation split, BENCHMARKS.md "
                     "'a centre search for box crops'); [] = the box's centre only")
-
     box_pose_recrops: int = Field(
         0, ge=0, le=5, description="box crops (a box or a segmentation): times the crop is made again where the best "
                                    "hypothesis says the object lies — the box fitted onto the category's hulls "
