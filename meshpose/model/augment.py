@@ -25,7 +25,12 @@ import torch.nn.functional as F
 from meshpose.geometry.torch_pose import rot_z_t
 
 __all__ = ["augment_views", "rotate_images", "rotate_masks", "compose_inplane_rotation", "rotate_pixels",
-           "random_inplane_angles", "random_zooms", "zoomed_uv", "color_jitter", "resize_images", "images_to_tensor"]
+           "random_inplane_angles", "random_zooms", "zoomed_uv", "random_paint_ratios", "darkened_paint",
+           "color_jitter", "resize_images", "images_to_tensor"]
+
+# The darkest paint a darkened view gets, as a share of its own: white paint (albedo about 0.9) times 0.1 is
+# about black paint's albedo (0.05-0.1), so the range spans light to black cars.
+DARKEST_PAINT_RATIO = 0.1
 
 
 def _inverse_affine(angles: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
@@ -102,6 +107,41 @@ def zoomed_uv(uv: torch.Tensor, zooms: torch.Tensor | None, centre: tuple[float,
     return c + zooms.to(uv.device, uv.dtype)[:, None, None] * (uv - c)
 
 
+def random_paint_ratios(n: int, probability: float, generator: torch.Generator | None = None
+                        ) -> torch.Tensor | None:
+    """(n,) paint brightness ratios (CPU float32): with ``probability`` log-uniform in [DARKEST_PAINT_RATIO, 1],
+    otherwise 1 (unchanged); None, drawing nothing from ``generator``, when ``probability`` is 0."""
+    if probability <= 0:
+        return None
+    darken = torch.rand(n, generator=generator) < probability
+    ratios = torch.exp(torch.rand(n, generator=generator) * math.log(DARKEST_PAINT_RATIO))
+    return torch.where(darken, ratios, torch.ones(n))
+
+
+def darkened_paint(images: torch.Tensor, foreground: torch.Tensor, ratios: torch.Tensor | None) -> torch.Tensor:
+    """Views of the same objects in darker paint: each image's paint pixels scaled by its ratio.
+
+    A pixel is paint when it is foreground and at least half as bright (luminance) as the foreground's median
+    pixel: the body covers most of a car's silhouette, so the median is its paint, and glass, tyres and the
+    underbody, darker than half of it on a light car, keep their colour. Scaling keeps the shading's ratios
+    across faces, so the same shape reads as a darker car (its highlights are dimmed with it).
+
+    Args:
+        images: (B, 3, S, S) float RGB in [0, 1]; foreground: (B, S, S) float or bool object masks (> 0.5 =
+            object); ratios: (B,) float in (0, 1] (1 = unchanged), or None (the images returned as they are).
+    Returns:
+        (B, 3, S, S) float, the same dtype and device.
+    """
+    if ratios is None:
+        return images
+    mask = foreground.to(images.device) > 0.5  # (B, S, S)
+    luma = (0.299 * images[:, 0] + 0.587 * images[:, 1] + 0.114 * images[:, 2])
+    median = torch.nanquantile(torch.where(mask, luma, torch.nan).flatten(1), 0.5, dim=1)  # (B,), nan if empty
+    paint = mask & (luma >= 0.5 * torch.nan_to_num(median, nan=2.0)[:, None, None])
+    scale = torch.where(paint, ratios.to(images.device, images.dtype)[:, None, None], 1.0)
+    return images * scale[:, None]
+
+
 def color_jitter(images: torch.Tensor, strength: float, generator: torch.Generator | None = None) -> torch.Tensor:
     """Per-image brightness/contrast/colour-balance jitter of (B, 3, H, W) [0, 1] images; strength 0 = identity.
 
@@ -143,25 +183,30 @@ def images_to_tensor(images: np.ndarray | torch.Tensor, device=None) -> torch.Te
 
 def augment_views(images: torch.Tensor, R: torch.Tensor, angles: torch.Tensor, color_strength: float = 0.0,
                   generator: torch.Generator | None = None, alpha: torch.Tensor | None = None,
-                  backgrounds: torch.Tensor | None = None, zooms: torch.Tensor | None = None
-                  ) -> tuple[torch.Tensor, torch.Tensor]:
+                  backgrounds: torch.Tensor | None = None, zooms: torch.Tensor | None = None,
+                  paint_ratios: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The training augmentation of a batch of posed views, labels kept exact.
 
     Args:
         images: (B, 3, S, S) float in [0, 1]; R: (B, 3, 3) mesh → camera; angles: (B,) radians (0 = none).
         color_strength: :func:`color_jitter` strength; generator: CPU generator of the jitter draws.
-        alpha: optional (B, S, S) float foreground masks of the views (1 = object), rotated with the images.
+        alpha: optional (B, S, S) float foreground masks of the views (1 = object), rotated with the images;
+            needed by ``backgrounds`` and ``paint_ratios``.
         backgrounds: optional (B, 3, S, S) float textures composited behind the rotated object (where alpha is
             0, the rotation's uncovered corners included); a white texture (1.0) leaves an image as it was.
         zooms: optional (B,) zoom factors about the image centre (:func:`random_zooms`); a zoom is not a rotation,
             so the caller moves the projected vertices with :func:`zoomed_uv` to keep the labels exact.
+        paint_ratios: optional (B,) paint brightness ratios (:func:`random_paint_ratios`), applied by
+            :func:`darkened_paint` before anything else.
     Returns:
-        (images', R'): the images rotated counter-clockwise by ``angles`` and zoomed by ``zooms`` (white fill),
-        composited over ``backgrounds`` and jittered, and ``R' = Rz(angles)·R`` so that every vertex projects onto
-        its rotated image location (before the zoom).
+        (images', R'): the images with their paint darkened, rotated counter-clockwise by ``angles`` and zoomed by
+        ``zooms`` (white fill), composited over ``backgrounds`` and jittered, and ``R' = Rz(angles)·R`` so that
+        every vertex projects onto its rotated image location (before the zoom).
     """
-    if (alpha is None) != (backgrounds is None):
-        raise ValueError("alpha and backgrounds go together")
+    if alpha is None and (backgrounds is not None or paint_ratios is not None):
+        raise ValueError("backgrounds and paint_ratios need alpha")
+    if paint_ratios is not None:
+        images = darkened_paint(images, alpha, paint_ratios)
     angles = angles.to(images.device, images.dtype)
     scale = None if zooms is None else zooms.to(images.device, images.dtype)
     rotate = bool((angles != 0).any()) or scale is not None

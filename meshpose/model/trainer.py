@@ -6,7 +6,8 @@ is handed are what it learns from.
 
 One step, for a batch of views shuffled across meshes:
     1. augment: rotate each image by φ ~ U(±inplane_aug_deg) about its centre (white fill), R' = Rz(φ)·R;
-       optional colour jitter; optionally a procedural texture behind the object (``background_aug``);
+       optional colour jitter; optionally a procedural texture behind the object (``background_aug``), a zoom
+       (``zoom_aug``) and darker paint (``paint_darken``);
     2. F = Φ(images) (B, d, h, w);
     3. project the icosphere vertices with R' (uv, depth), o_k = precomputed depth-test visibility (in-plane
        rotation does not change depths) ∧ inside the image; f_k = F(p_k) (bilinear, unit norm);
@@ -37,12 +38,13 @@ from meshpose.model.augment import (
     augment_views,
     images_to_tensor,
     random_inplane_angles,
+    random_paint_ratios,
     random_zooms,
     resize_images,
     rotate_images,
     zoomed_uv,
 )
-from meshpose.model.backgrounds import BackgroundAugmenter
+from meshpose.model.backgrounds import BackgroundAugmenter, foreground_masks
 from meshpose.model.camera import DEFAULT_DISTANCE, VirtualCamera, default_feature_stride
 from meshpose.model.encoder import InputTone, MeshPoseEncoder, build_encoder
 from meshpose.model.losses import ClutterBank, background_loss, contrastive_vertex_loss, sample_clutter_features
@@ -123,6 +125,10 @@ class TrainConfig(BaseModel):
                                        "in [1/(1 + z), 1 + z], the projected vertices moved with it (labels exact), "
                                        "so the features tolerate a box crop's scale error; 0 = off (the paper).")
     color_jitter: float = Field(0.0, ge=0, le=1, description="Brightness/contrast/colour jitter strength (0 = off).")
+    paint_darken: float = Field(
+        0.0, ge=0, le=1, description="Probability that a view's paint is darkened (meshpose.model.augment."
+                                     "darkened_paint: its paint pixels times a ratio log-uniform in [0.1, 1]), so "
+                                     "light training cars teach the encoder dark ones too; 0 = off (the paper).")
     input_tone: InputTone = Field(
         "linear", description="The encoder's input tone (meshpose.model.encoder.tone_mapped), kept in its checkpoint: "
                               "'linear' = the paper; 'log' = log units, in which shading shows as much on black "
@@ -356,6 +362,9 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
     backgrounds = (BackgroundAugmenter(images, config.background_aug, config.background_textures,
                                        seed=config.seed + 1, device=device)
                    if config.background_aug > 0 and n else None)
+    paint_masks = None  # (N, S, S) bool CPU: the views' objects, which the paint darkening needs
+    if config.paint_darken > 0 and n:
+        paint_masks = backgrounds.masks if backgrounds is not None else torch.from_numpy(foreground_masks(images))
 
     optimizer = torch.optim.Adam(encoder.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = len(_batches(n, config.batch_size, torch.Generator().manual_seed(0))) if n else 0
@@ -391,8 +400,12 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
             angles = random_inplane_angles(b, config.inplane_aug_deg, gen).to(device)
             zooms = random_zooms(b, config.zoom_aug, gen)
             alpha, texture = backgrounds(idx, gen) if backgrounds is not None else (None, None)
+            paint = random_paint_ratios(b, config.paint_darken, gen)
+            if paint is not None and alpha is None:
+                alpha = paint_masks[idx].to(device).float()
             x, R = augment_views(images_to_tensor(images_t[idx], device), rotations_t[idx].to(device), angles,
-                                 config.color_jitter, gen, alpha=alpha, backgrounds=texture, zooms=zooms)
+                                 config.color_jitter, gen, alpha=alpha, backgrounds=texture, zooms=zooms,
+                                 paint_ratios=paint)
             ids = mesh_ids_t[idx].to(device)
 
             feature_map = encoder(x.contiguous(memory_format=torch.channels_last))

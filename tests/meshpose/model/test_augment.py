@@ -12,7 +12,9 @@ from meshpose.model.augment import (
     augment_views,
     color_jitter,
     compose_inplane_rotation,
+    darkened_paint,
     images_to_tensor,
+    random_paint_ratios,
     random_zooms,
     resize_images,
     rotate_images,
@@ -99,6 +101,51 @@ def test_random_zooms_stay_in_their_log_symmetric_range():
     assert float(z.min()) >= 1 / 1.2 - 1e-6 and float(z.max()) <= 1.2 + 1e-6
     assert abs(float(torch.log(z).mean())) < 0.01 and float(z.max()) > 1.18 and float(z.min()) < 1 / 1.18
     assert random_zooms(5, 0.0) is None
+
+
+def toy_car(paint=(0.9, 0.9, 0.88)):
+    """(1, 3, S, S) a light body on white with a dark window inside it, and its (1, S, S) mask."""
+    image = torch.ones(1, 3, S, S)
+    image[0, :, 20:44, 10:54] = torch.tensor(paint)[:, None, None]
+    image[0, :, 24:30, 20:30] = torch.tensor([0.13, 0.16, 0.20])[:, None, None]  # glass
+    mask = torch.zeros(1, S, S)
+    mask[0, 20:44, 10:54] = 1.0
+    return image, mask
+
+
+def test_darkened_paint_scales_the_paint_and_keeps_glass_and_background():
+    image, mask = toy_car()
+    out = darkened_paint(image, mask, torch.tensor([0.1]))
+    np.testing.assert_allclose(out[0, :, 35, 30].numpy(), [0.09, 0.09, 0.088], atol=1e-6)  # paint × 0.1
+    np.testing.assert_allclose(out[0, :, 26, 25].numpy(), [0.13, 0.16, 0.20], atol=1e-6)  # glass kept
+    assert torch.equal(out[0, :, 5, 5], torch.ones(3))  # background kept
+    assert torch.equal(darkened_paint(image, mask, torch.tensor([1.0])), image)
+    assert darkened_paint(image, mask, None) is image
+    # An already dark car: its paint is its median too, so it is darkened, and nothing outside the mask moves.
+    dark, _ = toy_car(paint=(0.08, 0.08, 0.09))
+    out = darkened_paint(dark, mask, torch.tensor([0.5]))
+    assert float(out[0, 0, 35, 30]) == pytest.approx(0.04) and torch.equal(out[0, :, 5, 5], torch.ones(3))
+
+
+def test_augment_views_darkens_before_it_rotates():
+    image, mask = toy_car()
+    R = poses(1)
+    with pytest.raises(ValueError, match="need alpha"):
+        augment_views(image, R, torch.zeros(1), paint_ratios=torch.tensor([0.1]))
+    out, _ = augment_views(image, R, torch.tensor([math.pi / 2]), alpha=mask, paint_ratios=torch.tensor([0.1]))
+    expected = rotate_images(darkened_paint(image, mask, torch.tensor([0.1])), torch.tensor([math.pi / 2]))
+    torch.testing.assert_close(out, expected)
+
+
+def test_random_paint_ratios_darken_a_share_of_views_within_range():
+    r = random_paint_ratios(4000, 0.5, torch.Generator().manual_seed(0))
+    darkened = r < 1.0
+    assert abs(float(darkened.float().mean()) - 0.5) < 0.03
+    assert float(r.min()) >= 0.1 - 1e-6 and float(r[darkened].min()) < 0.11 and float(r.max()) <= 1.0
+    assert abs(float(torch.log(r[darkened]).mean()) - math.log(0.1) / 2) < 0.05  # log-uniform
+    gen = torch.Generator().manual_seed(0)
+    assert random_paint_ratios(5, 0.0, gen) is None
+    assert torch.equal(gen.get_state(), torch.Generator().manual_seed(0).get_state())  # nothing drawn when off
 
 
 def test_matches_opencv_rotation_convention():

@@ -109,6 +109,25 @@ def test_the_zoom_augmentation_moves_the_labels_with_the_views(monkeypatch):
     assert seen and all(z is None for z in seen)  # off by default: the paper's views, its random stream
 
 
+def test_the_paint_darkening_darkens_the_views_it_draws(monkeypatch):
+    from meshpose.model import trainer
+
+    seen = []
+    real = trainer.augment_views
+
+    def spy(images, *args, **kwargs):
+        seen.append((kwargs.get("paint_ratios"), kwargs.get("alpha")))
+        return real(images, *args, **kwargs)
+
+    monkeypatch.setattr(trainer, "augment_views", spy)
+    result = small_run(paint_darken=1.0, epochs=1)
+    assert all(np.isfinite(h["loss"]) for h in result.history)
+    assert seen and all(r is not None and a is not None and float(r.max()) < 1.0 for r, a in seen)
+    seen.clear()
+    small_run(epochs=1)
+    assert seen and all(r is None and a is None for r, a in seen)  # off by default: nothing drawn, no masks
+
+
 def test_rejects_bad_inputs():
     images = np.zeros((2, 32, 32, 3), np.uint8)
     R = toy_poses(2, 0)
