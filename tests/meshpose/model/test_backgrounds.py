@@ -81,8 +81,10 @@ def test_augment_views_composites_behind_the_rotated_object():
     # rotated by 45°, the corners the rotation uncovers are background too, not the white fill
     out, _ = augment_views(images, R, torch.full((2,), np.pi / 4), alpha=alpha, backgrounds=backgrounds)
     assert float(out[:, :, 0, 0].abs().max()) == 0.0
-    with pytest.raises(ValueError, match="together"):
-        augment_views(images, R, torch.zeros(2), alpha=alpha)
+    with pytest.raises(ValueError, match="need alpha"):
+        augment_views(images, R, torch.zeros(2), backgrounds=backgrounds)
+    out, _ = augment_views(images, R, torch.zeros(2), alpha=alpha)  # alpha alone (the paint's masks) changes nothing
+    assert torch.equal(out, images)
 
 
 def test_trainer_feeds_textured_views_to_the_encoder():
