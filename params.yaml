@@ -112,7 +112,7 @@ train:
   inplane_aug_deg: 15.0
   zoom_aug: 0.0
   color_jitter: 0.0
-  paint_darken: 0.0
+  paint_darken: 0.25
   input_tone: linear
   background_aug: 0.0
   background_textures: 256
