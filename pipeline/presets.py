@@ -44,7 +44,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         "superres": {"scale": 1},
         # 6 CPU epochs: Adam at 5e-4 (not NeMo's 1e-4) converges in that budget (BENCHMARKS.md: acc30 0.90 → 1.00)
         # a quarter of the views' paint darkened (train.paint_darken): chosen on a 120-photo validation split, 5 seeds
-        # (0.709 -> 0.780; BENCHMARKS.md, "dark paint from light paint"), test 0.714 -> 0.776
+        # (0.709 -> 0.779; BENCHMARKS.md, "dark paint from light paint"), test 0.714 -> 0.776
         "train": {"encoder": "resnet_tiny", "epochs": 6, "image_size": 128, "lr": 5e-4, "paint_darken": 0.25},
         # the hulls' front/back and registration make the category frame consistent, and only then does a longer
         # fine-tune pay (BENCHMARKS.md, "the merge's front/back decided by shape": validation 0.352 → 0.442 at 6

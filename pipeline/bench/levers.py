@@ -38,7 +38,8 @@ class Row:
 
 
 # each row switches one lever on over the row before; the last row is the default preset
-_NO_PRIOR = ("evaluate.elevation_prior_weight=0",)
+_NO_DARKENING = ("train.paint_darken=0",)
+_NO_PRIOR = ("evaluate.elevation_prior_weight=0", *_NO_DARKENING)
 _UNREFINED = ("evaluate.silhouette_refine_iterations=0", *_NO_PRIOR)
 _TILTED_FRAME = ("merge.level_frame=false", *_UNREFINED)
 _FULL_ALIGNMENT = ("evaluate.alignment=rotation", *_TILTED_FRAME)
@@ -64,7 +65,9 @@ ROWS: tuple[Row, ...] = (
     Row("+ silhouette refinement", "each rescored hypothesis moved by a pattern search on the features' score + "
                                    "the silhouette term", _NO_PRIOR),
     Row("+ elevation prior", "each hypothesis penalised by how far its camera lies outside the band of the training "
-                             "photos' elevations (the default)", ()),
+                             "photos' elevations", _NO_DARKENING),
+    Row("+ paint darkening", "a quarter of the training views' paint darkened, so light cars stand in for dark "
+                             "ones (the default)", ()),
 )
 WORLDS = ("hard", "clean", "cad")
 
