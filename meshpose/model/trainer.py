@@ -362,9 +362,10 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
     backgrounds = (BackgroundAugmenter(images, config.background_aug, config.background_textures,
                                        seed=config.seed + 1, device=device)
                    if config.background_aug > 0 and n else None)
-    paint_masks = None  # (N, S, S) bool CPU: the views' objects, which the paint darkening needs
-    if config.paint_darken > 0 and n:
-        paint_masks = backgrounds.masks if backgrounds is not None else torch.from_numpy(foreground_masks(images))
+    # (N, S, S) bool CPU: the views' objects, which the paint darkening needs (the background augmentation's alpha
+    # carries them when it is on)
+    paint_masks = (torch.from_numpy(foreground_masks(images))
+                   if config.paint_darken > 0 and backgrounds is None and n else None)
 
     optimizer = torch.optim.Adam(encoder.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = len(_batches(n, config.batch_size, torch.Generator().manual_seed(0))) if n else 0
