@@ -28,6 +28,7 @@ prepare:
   test_occlusion: 0
   num_train: 12
   num_test: 40
+  num_validation: 120
   image_size: 256
   focal_px: 480.0
   distance: 3.0

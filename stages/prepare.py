@@ -58,7 +58,11 @@ class Config(StageConfig):
     test_occlusion: int = Field(0, ge=0, le=3, description="occluders on the evaluation photos: NeMo's level "
                                                            "L1–L3 (20–40 / 40–60 / 60–80 % of the object); 0 = none")
     num_train: int = Field(12, ge=1, description="unannotated training images (one instance each if procedural)")
-    num_test: int = Field(40, ge=0, description="held-out test images")
+    num_test: int = Field(40, ge=0, description="held-out test images (eval_split 'test')")
+    num_validation: int = Field(
+        120, ge=0, description="held-out validation images (eval_split 'validation'): three times the test split, "
+                               "since 40 photos per seed could not tell a +0.07 lever from noise (BENCHMARKS.md, "
+                               "'dark paint from light paint'); evaluation is cheap beside training")
     image_size: int = Field(256, ge=32, description="rendered photo side, pixels")
     focal_px: float = Field(480.0, gt=0, description="photo camera focal length, pixels (at image_size 256)")
     distance: float = Field(3.0, gt=0, description="photo camera distance, object units")
@@ -90,6 +94,11 @@ class Config(StageConfig):
         if "elevation" in info.field_name and max(abs(v[0]), abs(v[1])) > 90:
             raise ValueError(f"range {v}: elevations lie within ±90°")
         return v
+
+    @property
+    def num_evaluation(self) -> int:
+        """The evaluation images prepare makes: ``num_validation`` on the validation split, else ``num_test``."""
+        return self.num_validation if self.eval_split == "validation" else self.num_test
 
 
 def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> StageManifest:
@@ -167,7 +176,7 @@ def _run_synthetic(cfg: Config, base: BaseConfig, ws: Workspace) -> StageResult:
     counts: dict[str, int] = {}
     for split, n, el_range, th_range, bg in (
             ("train", cfg.num_train, cfg.elevation_deg, cfg.theta_deg, cfg.background),
-            (evaluation, cfg.num_test, cfg.test_elevation_deg, cfg.test_theta_deg, cfg.test_background)):
+            (evaluation, cfg.num_evaluation, cfg.test_elevation_deg, cfg.test_theta_deg, cfg.test_background)):
         offset, stream = SPLITS[split]
         world = world_settings(cfg, cfg.test_occlusion if split != "train" else 0)
         sources = _sources(folders[split], base.category, max(n, 1), base.seed * 100_003 + offset, cfg.max_faces,
@@ -210,7 +219,7 @@ def _run_synthetic(cfg: Config, base: BaseConfig, ws: Workspace) -> StageResult:
     write_rows(out / "images.parquet", images, ImageRow)
     write_rows(hidden / "gt_poses.parquet", gts, GtPoseRow)
     write_rows(hidden / "instances.parquet", instances, HiddenInstanceRow)
-    result.counts = {"train_images": cfg.num_train, "test_images": cfg.num_test,
+    result.counts = {"train_images": cfg.num_train, "test_images": cfg.num_evaluation,
                      "evaluation_split_is_validation": int(evaluation == "validation"), **counts}
     return result
 

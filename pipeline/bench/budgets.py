@@ -34,6 +34,13 @@ class Budget:
     equal_steps: bool = True
     seeds: tuple[int, ...] = (0,)  # base.seed of each repetition (the levers suite reports mean ± std over them)
     description: str = ""
+    num_validation: int | None = None  # validation images per data setting (levers); None = 3 × num_test
+
+    @property
+    def validation_images(self) -> int:
+        """Validation images per data setting: ``num_validation``, or three times the test split (as prepare's
+        default, 120 beside 40)."""
+        return self.num_validation if self.num_validation is not None else 3 * self.num_test
 
 
 _COMMON = ("evaluate.overlays=0",)

@@ -150,7 +150,7 @@ def run_levers(budget: Budget, out: Path, rows: tuple[Row, ...], worlds: list[st
                     say(f"[{world} | {row.name} | {split} | seed {seed}]")
                     sets = list(budget.sets) + world_sets(world, cad) + list(row.sets) + [
                         f"base.seed={seed}", f"prepare.eval_split={split}", f"prepare.num_train={budget.num_train}",
-                        f"prepare.num_test={budget.num_test}"]
+                        f"prepare.num_test={budget.num_test}", f"prepare.num_validation={budget.validation_images}"]
                     entry = {"world": world, "row": row.name, "split": split, "seed": seed, "workspace": name}
                     try:
                         run = runner.run(name, budget.preset, sets)
