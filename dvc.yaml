@@ -194,6 +194,7 @@ stages:
     - meshpose/model/sphere_features.py
     - meshpose/model/trainer.py
     - meshpose/model/view_check.py
+    - meshpose/model/view_weights.py
     - meshpose/model/visual_hull.py
     - meshpose/parallel.py
     - meshpose/progress.py
@@ -265,6 +266,7 @@ stages:
     - meshpose/model/sphere_features.py
     - meshpose/model/trainer.py
     - meshpose/model/view_check.py
+    - meshpose/model/view_weights.py
     - meshpose/model/visual_hull.py
     - meshpose/parallel.py
     - meshpose/progress.py
@@ -336,6 +338,7 @@ stages:
     - meshpose/model/resnet.py
     - meshpose/model/trainer.py
     - meshpose/model/view_check.py
+    - meshpose/model/view_weights.py
     - meshpose/model/visual_hull.py
     - meshpose/parallel.py
     - meshpose/progress.py
@@ -422,6 +425,7 @@ stages:
     - meshpose/model/resnet.py
     - meshpose/model/trainer.py
     - meshpose/model/view_check.py
+    - meshpose/model/view_weights.py
     - meshpose/parallel.py
     - meshpose/progress.py
     - meshpose/render/__init__.py

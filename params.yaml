@@ -114,6 +114,7 @@ train:
   zoom_aug: 0.0
   color_jitter: 0.0
   paint_darken: 0.25
+  far_view_weight: 1.0
   input_tone: linear
   background_aug: 0.0
   background_textures: 256

@@ -82,28 +82,29 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     truth = annotations(ws, annotated)
     config = train_cfg.for_run(base.seed, base.device, **({"epochs": cfg.epochs} if cfg.epochs else {}))
     camera = make_camera(config)
-    a_images, a_rot, scales = [], [], {}
+    a_images, a_rot, a_az, scales = [], [], [], {}
     for oid in annotated:
         g = truth[oid]
         views, R, scales[oid] = annotated_view_set(sets[oid].images(ws), sets[oid].deltas_deg,
                                                    (g.azimuth_deg, g.elevation_deg, g.theta_deg), camera, cfg.rescale)
         a_images.append(views)
         a_rot.append(R)
+        a_az.append(np.asarray(sets[oid].deltas_deg, np.float64)[:, 0])
     a_groups = np.concatenate([np.full(len(v), i) for i, v in enumerate(a_images)])
-    a_images, a_rot = np.concatenate(a_images), np.concatenate(a_rot)
+    a_images, a_rot, a_az = np.concatenate(a_images), np.concatenate(a_rot), np.concatenate(a_az)
     unannotated = [sets[oid] for oid in sets if oid not in set(annotated)] if cfg.unannotated else []
     calibrated = None
     if unannotated and params.get("train", {}).get("orbit_calibration", True):
         by_id = {vs.object_id: vs for vs in unannotated}
         calibrated = calibrate_view_sets(list(by_id), lambda oid: (by_id[oid].images(ws), by_id[oid].deltas_deg),
                                          camera)
-    images, mesh_ids, rotations = a_images, np.zeros(len(a_images), np.int64), a_rot
+    images, mesh_ids, rotations, azimuths = a_images, np.zeros(len(a_images), np.int64), a_rot, a_az
     if unannotated:
-        u_images, u_ids, u_rot = stack_views(ws, unannotated, calibrated)
+        u_images, u_ids, u_rot, u_az = stack_views(ws, unannotated, calibrated)
         images, mesh_ids = np.concatenate([a_images, u_images]), np.concatenate([mesh_ids, u_ids + 1])
-        rotations = np.concatenate([a_rot, u_rot])
+        rotations, azimuths = np.concatenate([a_rot, u_rot]), np.concatenate([a_az, u_az])
     trained = train_with_progress(images, mesh_ids, rotations, config, f"few-shot {cfg.k}: train",
-                                  num_meshes=1 + len(unannotated))
+                                  num_meshes=1 + len(unannotated), view_azimuths_deg=azimuths)
     info: dict[str, Any] = {"annotated": len(annotated), "unannotated": len(unannotated), "views": int(len(images)),
                             "epochs": config.epochs, "scales": {k: round(v, 3) for k, v in scales.items()}}
     encoder, features = trained.encoder, trained.features.detach().cpu().float()
@@ -115,15 +116,15 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
         info["anchor_rotation_deg"] = float(np.degrees(geodesic_distance(R_anchor_from[0], np.eye(3))))
         category = merged.category_features.detach().cpu().float()
         if merge_cfg.finetune_epochs > 0:
-            m_images, _, m_rot = stack_views(ws, [unannotated[i] for i in chosen], calibrated,
-                                                     frame_change=lambda j: R_anchor_from[chosen[j] + 1]) \
-                if chosen else (a_images[:0], None, a_rot[:0])
+            m_images, _, m_rot, m_az = stack_views(ws, [unannotated[i] for i in chosen], calibrated,
+                                                   frame_change=lambda j: R_anchor_from[chosen[j] + 1]) \
+                if chosen else (a_images[:0], None, a_rot[:0], a_az[:0])
             # the anchor's own views are already in the category (= object) frame
             category, encoder = finetune_category_mesh(
                 np.concatenate([a_images, m_images]), np.concatenate([a_rot, np.asarray(m_rot, np.float32)]),
                 category, trained.vertices, trained.faces, encoder,
                 train_cfg.for_run(base.seed, base.device, epochs=merge_cfg.finetune_epochs),
-                f"few-shot {cfg.k}: fine-tune")
+                f"few-shot {cfg.k}: fine-tune", view_azimuths_deg=np.concatenate([a_az, m_az]))
         features = category
     else:
         features = features[0]

@@ -168,7 +168,7 @@ def instance_hulls(ws: Workspace, meshes, settings, merged: np.ndarray, measure_
     camera = (settings.image_size, settings.focal_px, settings.distance)
     for inst in meshes.instances:
         if merged[inst.mesh_index]:
-            images, _, view_rotations = stack_views(ws, [sets[inst.object_id]], calibrated)
+            images, _, view_rotations, _ = stack_views(ws, [sets[inst.object_id]], calibrated)
             masks = view_silhouettes(images)
             hulls[inst.mesh_index] = hull_points(masks, view_rotations, *camera)
             if measure_asymmetry:
@@ -197,14 +197,14 @@ def finetune_category(ws: Workspace, base: BaseConfig, train_cfg: TrainConfig, e
         return features, encoder
     sets = view_sets(ws)
     verdicts = view_checks(ws)
-    images, _, view_rotations = stack_views(
+    images, _, view_rotations, azimuths = stack_views(
         ws, [sets[inst.object_id] for inst in chosen], calibration(ws),
         frame_change=lambda i: rotations[chosen[i].mesh_index],
         checks=(train_cfg.view_check, verdicts) if verdicts is not None else None,
         photos=input_photos(ws, [inst.object_id for inst in chosen]) if train_cfg.input_photo else None)
     config = train_cfg.for_run(base.seed, base.device, epochs=epochs, view_check="none")
     return finetune_category_mesh(images, view_rotations, features, meshes.vertices, meshes.faces, encoder, config,
-                                  label)
+                                  label, view_azimuths_deg=azimuths)
 
 
 def _hypothesis_rank(label: str) -> int:

@@ -84,8 +84,9 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
                                      make_camera(config)) if cfg.orbit_calibration else None
     write_rows(out / "calibration.parquet", list((calibrated or {}).values()), CalibrationRow)
     photos = input_photos(ws, list(by_id)) if cfg.input_photo else None
-    images, mesh_ids, rotations = stack_views(ws, sets, calibrated, photos=photos)
-    result = train_with_progress(images, mesh_ids, rotations, config, "train neural meshes", num_meshes=len(sets))
+    images, mesh_ids, rotations, azimuths = stack_views(ws, sets, calibrated, photos=photos)
+    result = train_with_progress(images, mesh_ids, rotations, config, "train neural meshes", num_meshes=len(sets),
+                                 view_azimuths_deg=azimuths)
     save_encoder(out / "encoder.pt", result.encoder, result.model_settings(config, base.category, "instance"))
     clutter = result.clutter_bank.features if result.clutter_bank is not None else \
         torch.zeros(0, result.features.shape[-1])

@@ -50,13 +50,14 @@ class Config(StageConfig):
 
 
 def exact_views(ws: Workspace, category: str, input_photo: bool = False
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Exact emulated views of every training instance segment kept, on generate's grid and at its view size,
     upscaled like superres did; with ``input_photo`` each instance's segmented photo too, at its true pose (as
     train.input_photo gives the zero-annotation model). Returns images (N, S, S, 3) uint8, rotations (N, 3, 3)
-    float32, object frame → camera, (N,) int64 the instance each image is a view of (−1 for the photos), and the
+    float32, object frame → camera, (N,) int64 the instance each image is a view of (−1 for the photos), the
     training photos' true rotations (M, 3, 3) float64 (the elevation prior's, as merge gives zero-annotation its
-    photos' found ones)."""
+    photos' found ones), and each image's azimuth change from its input camera (N,) float64 degrees (0 for the
+    photos; ``train.far_view_weight`` weighs them as train weighs the generated views)."""
     from meshpose.synth import EmulatorNoise, emulate_views
 
     sets = view_sets(ws, "generate")
@@ -65,7 +66,7 @@ def exact_views(ws: Workspace, category: str, input_photo: bool = False
     truth = HiddenTruth(ws)
     rows = training_segments(ws)
     photos = input_photos(ws, [row.image_id for row in rows]) if input_photo else {}
-    images, rotations, instance, photo_rotations = [], [], [], []
+    images, rotations, instance, photo_rotations, azimuths = [], [], [], [], []
     for index, row in enumerate(rows):
         vs = sets[row.image_id]
         inst = truth.instance(row, size, category)
@@ -74,13 +75,15 @@ def exact_views(ws: Workspace, category: str, input_photo: bool = False
         images.append(upscale(views.images))
         rotations.append(pascal_pose_to_rotmat(*views.true_poses.T))
         instance.append(np.full(len(views.images), index, np.int64))
+        azimuths.append(np.asarray(vs.deltas_deg, np.float64)[:, 0])
         photo_rotations.append(pascal_pose_to_rotmat(*np.asarray(inst.pose, np.float64)[:, None]))
         if input_photo:
             images.append(resized_photo(photos[row.image_id], images[-1].shape[1])[None])
             rotations.append(photo_rotations[-1])
             instance.append(np.full(1, -1, np.int64))
+            azimuths.append(np.zeros(1))
     return (np.concatenate(images), np.concatenate(rotations).astype(np.float32), np.concatenate(instance),
-            np.concatenate(photo_rotations).astype(np.float64))
+            np.concatenate(photo_rotations).astype(np.float64), np.concatenate(azimuths))
 
 
 def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> StageManifest:
@@ -99,11 +102,11 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     if not cfg.enabled or not has_hidden_shapes(ws):
         result.counts = {"trained": 0}
         return finish_stage(ws, STAGE, config, result, started)
-    images, rotations, instance, photos = exact_views(ws, base.category, train_cfg.input_photo)
+    images, rotations, instance, photos, azimuths = exact_views(ws, base.category, train_cfg.input_photo)
     require_usable(STAGE, len(images), "exact views")
     train_config = train_cfg.for_run(base.seed, base.device)
     trained = train_with_progress(images, np.zeros(len(images), np.int64), rotations, train_config,
-                                  "train upper bound", num_meshes=1)
+                                  "train upper bound", num_meshes=1, view_azimuths_deg=azimuths)
     settings = trained.model_settings(train_config, base.category, "object")
     clutter = trained.clutter_bank.features.detach().cpu().numpy() if trained.clutter_bank is not None else None
     result.outputs = save_category_model(out, trained.encoder, settings, trained.vertices, trained.faces,

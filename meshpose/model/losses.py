@@ -46,8 +46,9 @@ def contrastive_vertex_loss(
     clutter_weight: float = 0.005,
     twins: torch.Tensor | None = None,
     twin_weight: float = 0.0,
+    view_weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """L_fg, averaged over the visible vertices of the batch.
+    """L_fg, averaged over the visible vertices of the batch (weighted by their view's weight when given).
 
     Args:
         vertex_features: (B, K, d) float, f_k sampled from each view's feature map (carries the gradient).
@@ -61,6 +62,8 @@ def contrastive_vertex_loss(
         twins: (K,) int64 the front/back twin of each vertex (:func:`meshpose.model.neural_mesh.twin_vertices`);
         twin_weight: w_t ≥ 0; the twin θ_twin[k] enters the denominator (1 + w_t) times instead of once, a hard
             negative for the pose's half-turn twin. 0 (or twins None) = NeMo's loss.
+        view_weights: optional (B,) float ≥ 0, each view's weight: the loss is the mean over visible (view, k)
+            weighted by their view's weight (None = all 1, NeMo's mean).
     Returns:
         scalar tensor; 0 (with a graph to ``vertex_features``) when nothing is visible.
     """
@@ -87,7 +90,11 @@ def contrastive_vertex_loss(
         twin_logits = logits.gather(1, twins.to(logits.device)[vertex_idx][:, None])[:, 0]
         log_norm = torch.logaddexp(log_norm, twin_logits + math.log(twin_weight))
     positive = logits.gather(1, vertex_idx[:, None])[:, 0]
-    return (log_norm - positive).mean()
+    per_anchor = log_norm - positive
+    if view_weights is None:
+        return per_anchor.mean()
+    w = view_weights.to(per_anchor.device, per_anchor.dtype)[view_idx]
+    return (w * per_anchor).sum() / w.sum().clamp(min=1e-12)
 
 
 def background_loss(clutter_features: torch.Tensor, mesh_features: torch.Tensor, valid: torch.Tensor | None = None,

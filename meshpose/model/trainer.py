@@ -14,6 +14,8 @@ One step, for a batch of views shuffled across meshes:
     4. clutter: ``clutter_per_image`` random feature cells wholly outside the rendered silhouette;
     5. loss = L_fg(f, θ_y, o, N_k, clutter bank) + bg_weight·mean(clutter·θ_y); Adam step; LR schedule step;
     6. θ_y ← momentum update with (f, o); the clutter features enter the FIFO bank.
+With ``far_view_weight`` < 1 and the views' azimuth changes given, steps 5 and 6 weigh each view by how near
+its input camera it lies (meshpose.model.view_weights).
 
 Optionally (``view_check``), after a share of the epochs every view is scored at its pose and at its front/back
 twin against its own instance mesh (meshpose.model.view_check); views whose twin wins are left out of the rest of
@@ -59,6 +61,7 @@ from meshpose.model.neural_mesh import (
     twin_vertices,
     vertex_neighbours,
 )
+from meshpose.model.view_weights import far_view_weights
 
 __all__ = ["TrainConfig", "TrainResult", "train_neural_meshes", "train_with_progress", "extract_features",
            "resolve_device", "make_camera", "lr_schedule_lambda", "finetune_category_mesh"]
@@ -129,6 +132,11 @@ class TrainConfig(BaseModel):
         0.0, ge=0, le=1, description="Probability that a view's paint is darkened (meshpose.model.augment."
                                      "darkened_paint: its paint pixels times a ratio log-uniform in [0.1, 1]), so "
                                      "light training cars teach the encoder dark ones too; 0 = off (the paper).")
+    far_view_weight: float = Field(
+        1.0, ge=0, le=1, description="Weight of a generated view opposite its input camera (|Δaz| = 180°) in the "
+                                     "contrastive loss and the mesh's momentum update; views weigh w + (1 − w)·"
+                                     "cos²(Δaz/2) (meshpose.model.view_weights): the generator's far views are its "
+                                     "least reliable. 1 = every view alike (the paper).")
     input_tone: InputTone = Field(
         "linear", description="The encoder's input tone (meshpose.model.encoder.tone_mapped), kept in its checkpoint: "
                               "'linear' = the paper; 'log' = log units, in which shading shows as much on black "
@@ -278,6 +286,7 @@ def train_neural_meshes(
     encoder: MeshPoseEncoder | None = None,
     bank: NeuralMeshBank | None = None,
     progress: ProgressFn | None = None,
+    view_azimuths_deg: np.ndarray | None = None,
 ) -> TrainResult:
     """Train one encoder and Y neural meshes jointly on posed views.
 
@@ -291,6 +300,9 @@ def train_neural_meshes(
         bank: continue training these meshes (its geometry wins over the config's icosphere); updated in place.
         progress: called as ``progress(epoch, step, total)`` after each step (epoch 0-based, step 1-based of
             ``total`` steps in the epoch).
+        view_azimuths_deg: optional (N,) float, each view's azimuth change Δaz from its set's input camera
+            (degrees; 0 for a photo): with ``config.far_view_weight`` < 1 the views are weighted by
+            :func:`meshpose.model.view_weights.far_view_weights`; None = every view weighs 1.
     Returns:
         :class:`TrainResult` (encoder in eval mode).
     """
@@ -306,6 +318,11 @@ def train_neural_meshes(
         raise ValueError("training needs at least 2 views (BatchNorm batches of ≥ 2)")
     if n and mesh_ids_np.min() < 0:
         raise ValueError("mesh_ids must be ≥ 0")
+    view_weights = None
+    if view_azimuths_deg is not None and config.far_view_weight < 1.0:
+        view_weights = far_view_weights(view_azimuths_deg, config.far_view_weight)
+        if view_weights.shape != (n,):
+            raise ValueError(f"need view_azimuths_deg ({n},), got {np.shape(view_azimuths_deg)}")
     if num_meshes is None:
         num_meshes = bank.num_meshes if bank is not None else int(mesh_ids_np.max(initial=-1)) + 1
     if n and mesh_ids_np.max() >= num_meshes:
@@ -320,13 +337,15 @@ def train_neural_meshes(
         try:
             if use_det:
                 torch.use_deterministic_algorithms(True, warn_only=True)
-            return _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank, progress, device)
+            return _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank, progress, device,
+                          view_weights)
         finally:
             if use_det:
                 torch.use_deterministic_algorithms(restore_det[0], warn_only=restore_det[1])
 
 
-def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank, progress, device) -> TrainResult:
+def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank, progress, device,
+           view_weights: np.ndarray | None) -> TrainResult:
     gen = torch.Generator().manual_seed(config.seed)
     if encoder is None:
         encoder = build_encoder(config.encoder, d=config.d, stride=config.resolved_stride(),
@@ -349,6 +368,7 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
     images_t = torch.from_numpy(np.ascontiguousarray(images))  # (N, S, S, 3) uint8, CPU
     mesh_ids_t = torch.from_numpy(mesh_ids_np)
     rotations_t = torch.from_numpy(rotations_np).clone()  # the view check may turn some; the caller's stay
+    weights_t = None if view_weights is None else torch.from_numpy(view_weights)
     n = images_t.shape[0]
 
     if config.visibility == "depth" and n:
@@ -408,6 +428,7 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
                                  config.color_jitter, gen, alpha=alpha, backgrounds=texture, zooms=zooms,
                                  paint_ratios=paint)
             ids = mesh_ids_t[idx].to(device)
+            weights = None if weights_t is None else weights_t[idx].to(device)
 
             feature_map = encoder(x.contiguous(memory_format=torch.channels_last))
             uv = zoomed_uv(camera.project(vertices, R)[0], zooms, camera.principal)
@@ -430,7 +451,8 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
                 valid = torch.zeros(b, 0, dtype=torch.bool, device=device)
             fg = contrastive_vertex_loss(vertex_feats, theta, visible, neighbours, clutter_bank.features,
                                          temperature=config.temperature, clutter_weight=config.clutter_weight,
-                                         twins=twins, twin_weight=config.twin_negative_weight)
+                                         twins=twins, twin_weight=config.twin_negative_weight,
+                                         view_weights=weights)
             bg = background_loss(clutter, theta, valid, weight=config.bg_weight) if clutter.shape[1] else fg * 0.0
             loss = fg + bg
 
@@ -438,7 +460,9 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
             loss.backward()
             optimizer.step()
             scheduler.step()
-            momentum_update(bank, ids, vertex_feats.detach(), visible, beta=config.momentum)
+            # a view of weight w moves its mesh as w of a view would
+            momentum_update(bank, ids, vertex_feats.detach(),
+                            visible if weights is None else visible * weights[:, None], beta=config.momentum)
             clutter_bank.push(clutter.detach()[valid])
 
             sums["loss"] += float(loss.detach()) * b
@@ -501,15 +525,17 @@ def train_with_progress(images, mesh_ids, rotations, config: TrainConfig, descri
 
 
 def finetune_category_mesh(images, rotations, features, vertices, faces, encoder: MeshPoseEncoder,
-                           config: TrainConfig, description: str) -> tuple[torch.Tensor, MeshPoseEncoder]:
+                           config: TrainConfig, description: str, view_azimuths_deg: np.ndarray | None = None
+                           ) -> tuple[torch.Tensor, MeshPoseEncoder]:
     """Keep training one category mesh and the encoder on posed views (merge's fine-tune).
 
     images (N, S, S, 3) uint8; rotations (N, 3, 3) category frame → camera; features (K, d) the mesh's start;
-    vertices (K, 3), faces (F, 3) its icosphere. Returns (features (K, d) float32 CPU, the encoder)."""
+    vertices (K, 3), faces (F, 3) its icosphere; view_azimuths_deg: as :func:`train_neural_meshes`. Returns
+    (features (K, d) float32 CPU, the encoder)."""
     features = torch.as_tensor(features, dtype=torch.float32)
     bank = NeuralMeshBank(1, vertices, faces, d=features.shape[-1], features=features[None])
     result = train_with_progress(images, np.zeros(len(images), np.int64), rotations, config, description,
-                                 encoder=encoder.train(), bank=bank)
+                                 encoder=encoder.train(), bank=bank, view_azimuths_deg=view_azimuths_deg)
     return result.features[0].detach().cpu().float(), result.encoder
 
 

@@ -40,16 +40,19 @@ def stack_views(ws: Workspace, sets: list[ViewSet], calibrated: dict[str, Calibr
     ({object id: (S', S', 3) uint8}, stages.catalog.images.input_photos) adds each set's input photo as one more
     view, last in its set, resized to the views' size, at the input camera's own pose (Δaz = Δel = 0 on the same
     orbit), zoomed like its views.
-    Returns images (N, S, S, 3) uint8, set ids (N,) int64 (position in ``sets``), rotations (N, 3, 3) float32.
+    Returns images (N, S, S, 3) uint8, set ids (N,) int64 (position in ``sets``), rotations (N, 3, 3) float32, and
+    each view's azimuth change from its set's input camera (N,) float64 degrees (the generator's Δaz; 0 for the
+    photo), which ``train.far_view_weight`` weighs the views by.
     """
     from meshpose.model.merge import compose_view_rotations
     from meshpose.model.orbit_calibration import orbit_rotations, rescale_views
     from meshpose.model.view_check import twin_rotations
 
-    images, ids, rotations = [], [], []
+    images, ids, rotations, azimuths = [], [], [], []
     for i, vs in enumerate(sets):
         views = vs.images(ws)
         photo = None if photos is None else resized_photo(photos[vs.object_id], views.shape[1])[None]
+        daz = np.asarray(vs.deltas_deg, np.float64)[:, 0]
         if calibrated is None:
             R = vs.nominal_rotations
             R_input = input_camera_rotation(None)
@@ -65,17 +68,19 @@ def stack_views(ws: Workspace, sets: list[ViewSet], calibrated: dict[str, Calibr
             if mode == "twin":
                 R = np.where(flagged[:, None, None], twin_rotations(R).numpy(), R)
             else:
-                views, R = views[~flagged], R[~flagged]
+                views, R, daz = views[~flagged], R[~flagged], daz[~flagged]
         if photo is not None:
-            views, R = np.concatenate([views, photo]), np.concatenate([R, R_input])
+            views, R, daz = np.concatenate([views, photo]), np.concatenate([R, R_input]), np.append(daz, 0.0)
         if frame_change is not None:
             R = compose_view_rotations(R, frame_change(i))
         images.append(views)
         ids.append(np.full(len(views), i, np.int64))
         rotations.append(R)
+        azimuths.append(daz)
     if not images:
         raise ConfigError("no view sets to train on")
-    return np.concatenate(images), np.concatenate(ids), np.concatenate(rotations).astype(np.float32)
+    return (np.concatenate(images), np.concatenate(ids), np.concatenate(rotations).astype(np.float32),
+            np.concatenate(azimuths))
 
 
 def calibration(ws: Workspace) -> dict[str, CalibrationRow] | None:

@@ -124,8 +124,8 @@ def test_the_input_photo_is_one_more_view_at_the_input_pose_in_its_views_framing
     sets = list(view_sets(ws).values())
     size = sets[0].images(ws).shape[1]
     photos = input_photos(ws, [vs.object_id for vs in sets], size)
-    images, ids, R = stack_views(ws, sets, calibration(ws))
-    with_photo, ids_p, R_p = stack_views(ws, sets, calibration(ws), photos=photos)
+    images, ids, R, _ = stack_views(ws, sets, calibration(ws))
+    with_photo, ids_p, R_p, az_p = stack_views(ws, sets, calibration(ws), photos=photos)
     assert len(with_photo) == len(images) + len(sets)
     start = 0
     for i, vs in enumerate(sets):
@@ -134,6 +134,7 @@ def test_the_input_photo_is_one_more_view_at_the_input_pose_in_its_views_framing
         assert np.array_equal(with_photo[own], images[start:start + m]) and (ids_p[own] == i).all()
         photo, view0 = with_photo[start + i + m], with_photo[start + i]  # view 0 is the input view Δ = (0, 0)
         assert ids_p[start + i + m] == i
+        assert az_p[start + i + m] == 0.0 and np.array_equal(az_p[own], vs.deltas_deg[:, 0])
         np.testing.assert_allclose(R_p[start + i + m], R_p[start + i], atol=1e-6)
         a, b = view_silhouettes(np.stack([photo, view0]))
         assert (a & b).sum() / (a | b).sum() > 0.6, vs.object_id  # the generator's framing: same place and size

@@ -129,6 +129,23 @@ def test_batched_views_average_over_all_visible_anchors():
     assert loss.item() == pytest.approx(sum(per_row) / 4, rel=1e-10)
 
 
+def test_view_weights_weigh_each_views_anchors():
+    f, theta = toy()
+    ft, tt = as_tensors(f, theta)
+    f2, t2 = torch.cat([ft, ft.flip(1)]), torch.cat([tt, tt])
+    vis = torch.tensor([[True, True, False], [False, True, True]])
+    plain = contrastive_vertex_loss(f2, t2, vis).item()
+    same = contrastive_vertex_loss(f2, t2, vis, view_weights=torch.tensor([2.0, 2.0])).item()
+    assert same == pytest.approx(plain, rel=1e-12)  # equal weights: NeMo's mean
+    first = (reference(f, theta, [1, 0, 0]) + reference(f, theta, [0, 1, 0])) / 2
+    second = (reference(f[::-1], theta, [0, 1, 0]) + reference(f[::-1], theta, [0, 0, 1])) / 2
+    only_first = contrastive_vertex_loss(f2, t2, vis, view_weights=torch.tensor([1.0, 0.0])).item()
+    assert only_first == pytest.approx(first, rel=1e-10)
+    mixed = contrastive_vertex_loss(f2, t2, vis, view_weights=torch.tensor([3.0, 1.0])).item()
+    assert mixed == pytest.approx((3 * 2 * first + 2 * second) / 8, rel=1e-10)
+    assert contrastive_vertex_loss(f2, t2, vis, view_weights=torch.zeros(2)).item() == 0.0
+
+
 def test_background_loss_hand_computed():
     clutter = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]])
     theta = torch.tensor([[[1.0, 0.0], [0.6, 0.8], [0.0, -1.0]]])

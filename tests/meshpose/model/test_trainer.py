@@ -45,13 +45,13 @@ def test_learns_discriminative_vertex_features(colored_sphere_painter):
     assert hit_rate > 10 * chance, hit_rate
 
 
-def small_run(**overrides):
+def small_run(azimuths=None, **overrides):
     R = toy_poses(12, seed=2)
     images = np.random.default_rng(0).integers(0, 255, (12, 40, 40, 3)).astype(np.uint8)  # resized to 32
     settings = dict(encoder="resnet_tiny", d=16, image_size=32, epochs=2, batch_size=4, seed=3, device="cpu",
                     icosphere_subdivisions=2, clutter_bank_size=64)
     config = TrainConfig(**{**settings, **overrides})
-    return train_neural_meshes(images, np.array([0, 1] * 6), R, config, num_meshes=3)
+    return train_neural_meshes(images, np.array([0, 1] * 6), R, config, num_meshes=3, view_azimuths_deg=azimuths)
 
 
 def test_deterministic_and_untouched_meshes_keep_their_init():
@@ -126,6 +126,21 @@ def test_the_paint_darkening_darkens_the_views_it_draws(monkeypatch):
     seen.clear()
     small_run(epochs=1)
     assert seen and all(r is None and a is None for r, a in seen)  # off by default: nothing drawn, no masks
+
+
+def test_the_far_view_weight_weighs_views_by_their_azimuth_change():
+    v, f = make_icosphere(2, 0.55)
+    init = NeuralMeshBank(3, v, f, d=16, seed=3).features
+    opposite = np.full(12, 180.0)
+    silent = small_run(opposite, far_view_weight=0.0, epochs=1)  # every view weighs 0: no mesh moves
+    assert torch.equal(silent.features, init) and silent.history[0]["fg_loss"] == 0.0
+    plain = small_run(epochs=1)
+    assert torch.equal(small_run(opposite, epochs=1).features, plain.features)  # 1 (the default): ignored
+    mixed = np.array([0.0, 180.0, 90.0, -45.0] * 3)
+    weighed = small_run(mixed, far_view_weight=0.5, epochs=1)
+    assert not torch.equal(weighed.features, plain.features)
+    with pytest.raises(ValueError, match="view_azimuths_deg"):
+        small_run(np.zeros(5), far_view_weight=0.5, epochs=1)
 
 
 def test_rejects_bad_inputs():
