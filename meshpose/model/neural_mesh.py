@@ -304,7 +304,9 @@ def momentum_update(bank: NeuralMeshBank | torch.Tensor, mesh_ids: torch.Tensor,
         bank: a :class:`NeuralMeshBank` or its (Y, K, d) features tensor, modified in place.
         mesh_ids: (B,) int64 in [0, Y), the mesh of each view.
         features: (B, K, d) float, observed f_k (detached; unit norm expected).
-        visible: (B, K) bool or {0, 1} float, o_k.
+        visible: (B, K) bool or {0, 1} float, o_k; or o_k times a weight ≥ 0 of the view (train.far_view_weight):
+            the features are averaged with these weights, and a weight sum w below 1 shrinks the step, θ_k ←
+            normalise(w (1 − β) f̄_k + β θ_k), so one view of weight w moves the mesh about w of a view's step.
         beta: momentum β.
     """
     theta = bank.features if isinstance(bank, NeuralMeshBank) else bank

@@ -192,6 +192,21 @@ def test_momentum_update_averages_views_of_one_mesh_and_accepts_a_bank():
     assert torch.equal(bank.features[0, 1:], torch.tensor([1.0, 0.0]).expand(11, 2))
 
 
+def test_momentum_update_with_weighted_views():
+    theta = torch.tensor([[[1.0, 0.0], [1.0, 0.0]]])
+    f = torch.tensor([[[0.0, 1.0], [0.0, 1.0]], [[0.0, -1.0], [0.0, 1.0]]])
+    # vertex 0: one view of weight 0.5 (w (1 − β) f + β θ); vertex 1: two views of weights 3 and 1, averaged by them
+    weights = torch.tensor([[0.5, 3.0], [0.0, 1.0]])
+    momentum_update(theta, torch.tensor([0, 0]), f, weights, beta=0.9)
+    v0 = torch.tensor([0.9, 0.5 * 0.1])
+    torch.testing.assert_close(theta[0, 0], v0 / v0.norm())
+    v1 = torch.tensor([0.9, 0.1])  # the weighted mean of (0, 1) and (0, 1) is (0, 1), weight sum 4 ≥ 1
+    torch.testing.assert_close(theta[0, 1], v1 / v1.norm())
+    zero = torch.tensor([[[1.0, 0.0]]])
+    momentum_update(zero, torch.tensor([0]), f[:1, :1], torch.zeros(1, 1), beta=0.9)
+    assert torch.equal(zero, torch.tensor([[[1.0, 0.0]]]))  # weight 0: unchanged
+
+
 def test_sample_vertex_features_bilinear():
     cam = VirtualCamera(16, feature_stride=4)
     fmap = torch.zeros(1, 2, 4, 4)
