@@ -150,6 +150,7 @@ evaluate:
   silhouette_refine_iterations: 4
   elevation_prior_weight: 3.0
   elevation_prior_sigmas: 1.5
+  crop_background: photo
   box_centre_shifts_px: [-6.0, -3.0, 0.0, 3.0, 6.0]
   box_pose_recrops: 0
   protocols: [zero_annotation, upper_bound]

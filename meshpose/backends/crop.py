@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["CropTransform", "crop_on_white", "centred_crop", "mask_bbox", "warp_to_canvas", "warp_mask",
-           "centred_transform"]
+__all__ = ["CropTransform", "crop_on_white", "white_outside", "centred_crop", "mask_bbox", "warp_to_canvas",
+           "warp_mask", "centred_transform"]
 
 
 @dataclass(frozen=True)
@@ -65,6 +65,12 @@ def mask_bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
     return int(cols[0]), int(rows[0]), int(cols[-1]), int(rows[-1])
 
 
+def white_outside(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 copy of ``image`` with white (255) wherever the (H, W) bool ``mask`` is False: the object
+    alone on white, as Zero-1-to-3's input (and so every view generated from it) shows it."""
+    return np.where(np.asarray(mask, bool)[..., None], image, np.uint8(255)).astype(np.uint8)
+
+
 def crop_on_white(
     image: np.ndarray, mask: np.ndarray, out_size: int = 256, fit: int = 200
 ) -> tuple[np.ndarray, CropTransform]:
@@ -84,8 +90,8 @@ def crop_on_white(
     j0, i0, j1, i1 = mask_bbox(mask)
     width, height = j1 + 1 - j0, i1 + 1 - i0
     scale = float(fit) / float(max(width, height))
-    whitened = np.where(mask[..., None], image, np.uint8(255)).astype(np.uint8)
-    return centred_crop(whitened, (0.5 * (j0 + j1 + 1), 0.5 * (i0 + i1 + 1)), scale, out_size, blur_below=1.0)
+    return centred_crop(white_outside(image, mask), (0.5 * (j0 + j1 + 1), 0.5 * (i0 + i1 + 1)), scale, out_size,
+                        blur_below=1.0)
 
 
 def centred_crop(image: np.ndarray, centre_uv, scale: float, size: int,

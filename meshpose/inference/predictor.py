@@ -33,7 +33,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from meshpose.arrays import to_numpy
-from meshpose.backends.crop import warp_mask
+from meshpose.backends.crop import warp_mask, white_outside
 from meshpose.geometry.pose import rotmat_to_pascal_pose
 from meshpose.inference.elevation_prior import ElevationPrior
 from meshpose.inference.exported import (
@@ -138,6 +138,11 @@ class SearchSettings(BaseModel):
                                       "training photos' elevations, about their mean (chosen on two validation "
                                       "splits, the world's and one with its photos drawn at the training photos' "
                                       "elevations: 1 gains more on the first and loses on the second)")
+    crop_background: Literal["photo", "white"] = Field(
+        "photo", description="what the encoder sees around the object: 'photo' = the crop as it is (the paper, "
+                             "NeMo); 'white' = white outside the object's mask (segment's, or the segmentation "
+                             "that located it), as segment crops the training photos for the generator and as "
+                             "every training view shows its object; a crop without a mask stays as it is")
     box_centre_shifts_px: tuple[float, ...] = Field(
         (-6.0, -3.0, 0.0, 3.0, 6.0),
         description="fast mode, box crops (a given box or a segmentation, not the annotation's camera): after the "
@@ -446,12 +451,16 @@ class PoseEstimator:
                        ) -> list[list[PoseHypothesis]]:
         """Hypotheses (the model's frame, best first) for (N, S, S, 3) uint8 crops already in the virtual camera;
         ``top_k`` defaults to the search settings'. masks: optional N (S, S) bool object masks in the crops (None
-        entries allowed) for the silhouette term; refine: as :meth:`estimate_maps`."""
+        entries allowed) for the silhouette term and, with ``crop_background='white'``, the crops' whitening;
+        refine: as :meth:`estimate_maps`."""
         top_k = self.search.top_k if top_k is None else int(top_k)
         crops = np.asarray(crops)
         S = self.camera.image_size
         if crops.ndim != 4 or crops.shape[1:] != (S, S, 3):
             raise ValueError(f"crops must be (N, {S}, {S}, 3) uint8, got {crops.shape}")
+        if self.search.crop_background == "white" and masks is not None:
+            crops = np.stack([crop if mask is None or not np.any(mask) else white_outside(crop, mask)
+                              for crop, mask in zip(crops, masks, strict=True)])
         return self.estimate_maps(self.model.feature_maps(crops), top_k, masks, refine)
 
     def estimate_maps(self, maps, top_k: int | None = None, masks=None, refine: bool = True
