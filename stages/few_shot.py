@@ -89,7 +89,7 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
                                                    (g.azimuth_deg, g.elevation_deg, g.theta_deg), camera, cfg.rescale)
         a_images.append(views)
         a_rot.append(R)
-        a_az.append(np.asarray(sets[oid].deltas_deg, np.float64)[:, 0])
+        a_az.append(sets[oid].delta_azimuths_deg)
     a_groups = np.concatenate([np.full(len(v), i) for i, v in enumerate(a_images)])
     a_images, a_rot, a_az = np.concatenate(a_images), np.concatenate(a_rot), np.concatenate(a_az)
     unannotated = [sets[oid] for oid in sets if oid not in set(annotated)] if cfg.unannotated else []

@@ -75,7 +75,7 @@ def exact_views(ws: Workspace, category: str, input_photo: bool = False
         images.append(upscale(views.images))
         rotations.append(pascal_pose_to_rotmat(*views.true_poses.T))
         instance.append(np.full(len(views.images), index, np.int64))
-        azimuths.append(np.asarray(vs.deltas_deg, np.float64)[:, 0])
+        azimuths.append(vs.delta_azimuths_deg)
         photo_rotations.append(pascal_pose_to_rotmat(*np.asarray(inst.pose, np.float64)[:, None]))
         if input_photo:
             images.append(resized_photo(photos[row.image_id], images[-1].shape[1])[None])

@@ -52,7 +52,7 @@ def stack_views(ws: Workspace, sets: list[ViewSet], calibrated: dict[str, Calibr
     for i, vs in enumerate(sets):
         views = vs.images(ws)
         photo = None if photos is None else resized_photo(photos[vs.object_id], views.shape[1])[None]
-        daz = np.asarray(vs.deltas_deg, np.float64)[:, 0]
+        daz = vs.delta_azimuths_deg
         if calibrated is None:
             R = vs.nominal_rotations
             R_input = input_camera_rotation(None)

@@ -27,6 +27,11 @@ class ViewSet:
         return np.array([[r.delta_azimuth_deg, r.delta_elevation_deg] for r in self.rows], np.float64).reshape(-1, 2)
 
     @property
+    def delta_azimuths_deg(self) -> np.ndarray:
+        """(M,) float64 requested Δaz degrees, view order: each view's azimuth change from the input camera."""
+        return self.deltas_deg[:, 0]
+
+    @property
     def nominal_rotations(self) -> np.ndarray:
         """(M, 3, 3) float64 the paper's P_m = LookAt(Δaz, Δel) (P_y = I), instance frame → camera."""
         return np.stack([np.reshape(r.nominal_rotation, (3, 3)) for r in self.rows])
