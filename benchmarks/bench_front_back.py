@@ -32,6 +32,11 @@ def end_of(azimuth_deg: float) -> str:
     return "front" if a < 45.0 or a > 315.0 else ("back" if 135.0 < a < 225.0 else "side")
 
 
+def end_seen(rotation) -> str:
+    """:func:`end_of` the azimuth of a (3, 3) object → camera rotation."""
+    return end_of(float(np.degrees(rotmat_to_pascal_pose(rotation)[0])))
+
+
 def flips_by_end(workspace: Path, protocol: str) -> dict[str, tuple[int, int]] | None:
     """{end: (flips, photos)} of one protocol's top-1 predictions in ``workspace``; None if it has none."""
     rows = [r for r in read_rows(workspace / "artifacts" / "evaluate" / "predictions.parquet", PredictionRow)
@@ -45,7 +50,7 @@ def flips_by_end(workspace: Path, protocol: str) -> dict[str, tuple[int, int]] |
     if protocol == "zero_annotation":
         R_pred = R_pred @ oracle_alignment(R_pred, R_gt)
     errors = rotation_errors_deg(R_pred, R_gt)
-    ends = [end_of(float(np.degrees(rotmat_to_pascal_pose(R)[0]))) for R in R_gt]
+    ends = [end_seen(R) for R in R_gt]
     return {end: (sum(1 for e, x in zip(ends, errors, strict=True) if e == end and x > FLIP_DEG), ends.count(end))
             for end in ENDS}
 

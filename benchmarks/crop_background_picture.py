@@ -3,7 +3,7 @@ surroundings.
 
     python benchmarks/crop_background_picture.py WORKSPACE OUT.png     # a workspace evaluate has run in
 
-Top row: the known crops of the first test photos taken within 45° of the front (`bench_front_back.end_of`), as
+Top row: the known crops of the first test photos taken within 45° of the front (`bench_front_back.end_seen`), as
 they are (the ground shadow, the studio's grey); bottom row: the same crops white outside segment's mask
 (``evaluate.crop_background=white``). Each is captioned with the upper bound's top-1 error there, in degrees (the
 bound is in the object frame: no alignment). A benchmark picture: it reads the hidden truth.
@@ -17,9 +17,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from benchmarks.bench_front_back import end_of
-from meshpose.backends.crop import white_outside
-from meshpose.geometry.pose import rotmat_to_pascal_pose
+from benchmarks.bench_front_back import end_seen
+from meshpose.backends.crop import whitened_crops
 from meshpose.inference.predictor import PoseEstimator
 from meshpose.metrics import rotation_errors_deg
 from meshpose.viz import draw_caption
@@ -38,13 +37,12 @@ def main() -> None:
     args = ap.parse_args()
     tests = test_set(Workspace(args.workspace), args.category)
     estimator = PoseEstimator.load(args.workspace / "artifacts" / "upper_bound")
-    fronts = [i for i, R in enumerate(tests.rotations)
-              if end_of(float(np.degrees(rotmat_to_pascal_pose(R)[0]))) == "front"][:args.photos]
+    fronts = [i for i, R in enumerate(tests.rotations) if end_seen(R) == "front"][:args.photos]
     if not fronts:
         raise SystemExit(f"{args.workspace}: no test photo within 45° of the front")
     crops = tests.known_crops(estimator.camera)[fronts]
     masks = [tests.known_masks(estimator.camera)[i] for i in fronts]
-    white = np.stack([c if m is None else white_outside(c, m) for c, m in zip(crops, masks, strict=True)])
+    white = whitened_crops(crops, masks)
     rows = []
     for label, images in (("as is", crops), ("white", white)):
         hyps = estimator.estimate_crops(images, masks=masks)

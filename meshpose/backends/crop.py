@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["CropTransform", "crop_on_white", "white_outside", "centred_crop", "mask_bbox", "warp_to_canvas",
-           "warp_mask", "centred_transform"]
+__all__ = ["CropTransform", "crop_on_white", "white_outside", "whitened_crops", "centred_crop", "mask_bbox",
+           "warp_to_canvas", "warp_mask", "centred_transform"]
 
 
 @dataclass(frozen=True)
@@ -69,6 +69,13 @@ def white_outside(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8 copy of ``image`` with white (255) wherever the (H, W) bool ``mask`` is False: the object
     alone on white, as Zero-1-to-3's input (and so every view generated from it) shows it."""
     return np.where(np.asarray(mask, bool)[..., None], image, np.uint8(255)).astype(np.uint8)
+
+
+def whitened_crops(crops: np.ndarray, masks) -> np.ndarray:
+    """(N, S, S, 3) uint8: each crop :func:`white_outside` its (S, S) bool mask of ``masks`` (N entries); a crop
+    whose mask is None or empty stays as it is (nothing says where its object is)."""
+    return np.stack([crop if mask is None or not np.any(mask) else white_outside(crop, mask)
+                     for crop, mask in zip(crops, masks, strict=True)])
 
 
 def crop_on_white(

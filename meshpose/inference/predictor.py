@@ -33,7 +33,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from meshpose.arrays import to_numpy
-from meshpose.backends.crop import warp_mask, white_outside
+from meshpose.backends.crop import warp_mask, whitened_crops
 from meshpose.geometry.pose import rotmat_to_pascal_pose
 from meshpose.inference.elevation_prior import ElevationPrior
 from meshpose.inference.exported import (
@@ -459,8 +459,7 @@ class PoseEstimator:
         if crops.ndim != 4 or crops.shape[1:] != (S, S, 3):
             raise ValueError(f"crops must be (N, {S}, {S}, 3) uint8, got {crops.shape}")
         if self.search.crop_background == "white" and masks is not None:
-            crops = np.stack([crop if mask is None or not np.any(mask) else white_outside(crop, mask)
-                              for crop, mask in zip(crops, masks, strict=True)])
+            crops = whitened_crops(crops, masks)
         return self.estimate_maps(self.model.feature_maps(crops), top_k, masks, refine)
 
     def estimate_maps(self, maps, top_k: int | None = None, masks=None, refine: bool = True
