@@ -119,12 +119,13 @@ def angle_labels(R: np.ndarray, bins: dict[str, AngleBins]) -> dict[str, np.ndar
 def train_supervised(images: np.ndarray, rotations: np.ndarray, config, settings: ClassifierSettings,
                      epochs: int, progress_description: str = "supervised baseline") -> tuple[PoseClassifier, list]:
     """Train the pose classifier on posed images (the trainer's seed, optimiser, LR schedule, batch size and
-    in-plane augmentation). images (N, S, S, 3) uint8; rotations (N, 3, 3) object frame → camera.
-    Returns (classifier in eval mode, history of {epoch, loss, seconds, images_per_s})."""
-    from meshpose.model.augment import augment_views, images_to_tensor, random_inplane_angles, resize_images
-    from meshpose.model.backgrounds import BackgroundAugmenter
+    augmentation, ``meshpose.model.view_augmenter``: in-plane rotation, zoom, backgrounds, darker paint, colour
+    jitter; a zoom leaves the pose label as it is). images (N, S, S, 3) uint8; rotations (N, 3, 3) object frame →
+    camera. Returns (classifier in eval mode, history of {epoch, loss, seconds, images_per_s})."""
+    from meshpose.model.augment import resize_images
     from meshpose.model.encoder import build_encoder
     from meshpose.model.trainer import lr_schedule_lambda, resolve_device
+    from meshpose.model.view_augmenter import ViewAugmenter
     from meshpose.progress import progress_bar
 
     bins = angle_bins(settings)
@@ -140,11 +141,8 @@ def train_supervised(images: np.ndarray, rotations: np.ndarray, config, settings
         n = len(images)
         steps = -(-n // config.batch_size)
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_schedule_lambda(config, epochs * steps))
-        images_t = torch.from_numpy(np.ascontiguousarray(images))
         rotations_t = torch.from_numpy(np.asarray(rotations, np.float32))
-        backgrounds = (BackgroundAugmenter(images, config.background_aug, config.background_textures,
-                                           seed=config.seed + 1, device=device)
-                       if config.background_aug > 0 and n else None)
+        augmenter = ViewAugmenter(images, config, device)
         history = []
         model.train()
         with progress_bar(progress_description, total=max(1, epochs * steps)) as advance:
@@ -154,11 +152,8 @@ def train_supervised(images: np.ndarray, rotations: np.ndarray, config, settings
                 for idx in perm.split(config.batch_size):
                     if len(idx) < 2:  # BatchNorm
                         continue
-                    angles = random_inplane_angles(len(idx), config.inplane_aug_deg, gen)
-                    alpha, texture = backgrounds(idx, gen) if backgrounds is not None else (None, None)
-                    x, R = augment_views(images_to_tensor(images_t[idx], device), rotations_t[idx].to(device),
-                                         angles.to(device), config.color_jitter, gen, alpha=alpha,
-                                         backgrounds=texture)
+                    batch = augmenter(idx, rotations_t[idx], gen)  # the trainer's augmentation, zooms and all
+                    x, R = batch.images, batch.rotations
                     labels = angle_labels(R.detach().cpu().numpy(), bins)
                     logits = model(x)
                     loss = sum(F.cross_entropy(logits[name], torch.as_tensor(labels[name], device=device))

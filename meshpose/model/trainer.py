@@ -36,17 +36,7 @@ import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
 
 from meshpose.geometry.proxy import proxy_normals
-from meshpose.model.augment import (
-    augment_views,
-    images_to_tensor,
-    random_inplane_angles,
-    random_paint_ratios,
-    random_zooms,
-    resize_images,
-    rotate_images,
-    zoomed_uv,
-)
-from meshpose.model.backgrounds import BackgroundAugmenter, foreground_masks
+from meshpose.model.augment import images_to_tensor, resize_images, rotate_images, zoomed_uv
 from meshpose.model.camera import DEFAULT_DISTANCE, VirtualCamera, default_feature_stride
 from meshpose.model.encoder import InputTone, MeshPoseEncoder, build_encoder
 from meshpose.model.losses import ClutterBank, background_loss, contrastive_vertex_loss, sample_clutter_features
@@ -61,6 +51,7 @@ from meshpose.model.neural_mesh import (
     twin_vertices,
     vertex_neighbours,
 )
+from meshpose.model.view_augmenter import ViewAugmenter
 from meshpose.model.view_weights import far_view_weights
 
 __all__ = ["TrainConfig", "TrainResult", "train_neural_meshes", "train_with_progress", "extract_features",
@@ -379,13 +370,7 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
         static_background = sphere_background_cells(camera, sphere_radius, device=device)
         normals = proxy_normals(vertices)  # fitted once: the geometry does not change during training
 
-    backgrounds = (BackgroundAugmenter(images, config.background_aug, config.background_textures,
-                                       seed=config.seed + 1, device=device)
-                   if config.background_aug > 0 and n else None)
-    # (N, S, S) bool CPU: the views' objects, which the paint darkening needs (the background augmentation's alpha
-    # carries them when it is on)
-    paint_masks = (torch.from_numpy(foreground_masks(images))
-                   if config.paint_darken > 0 and backgrounds is None and n else None)
+    augmenter = ViewAugmenter(images, config, device)
 
     optimizer = torch.optim.Adam(encoder.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = len(_batches(n, config.batch_size, torch.Generator().manual_seed(0))) if n else 0
@@ -418,15 +403,8 @@ def _train(images, mesh_ids_np, rotations_np, config, num_meshes, encoder, bank,
         batches = [active[b] for b in _batches(len(active), config.batch_size, gen)]
         for step, idx in enumerate(batches):
             b = len(idx)
-            angles = random_inplane_angles(b, config.inplane_aug_deg, gen).to(device)
-            zooms = random_zooms(b, config.zoom_aug, gen)
-            alpha, texture = backgrounds(idx, gen) if backgrounds is not None else (None, None)
-            paint = random_paint_ratios(b, config.paint_darken, gen)
-            if paint is not None and alpha is None:
-                alpha = paint_masks[idx].to(device).float()
-            x, R = augment_views(images_to_tensor(images_t[idx], device), rotations_t[idx].to(device), angles,
-                                 config.color_jitter, gen, alpha=alpha, backgrounds=texture, zooms=zooms,
-                                 paint_ratios=paint)
+            batch = augmenter(idx, rotations_t[idx], gen)
+            x, R, angles, zooms = batch.images, batch.rotations, batch.angles, batch.zooms
             ids = mesh_ids_t[idx].to(device)
             weights = None if weights_t is None else weights_t[idx].to(device)
 

@@ -110,16 +110,16 @@ def test_the_zoom_augmentation_moves_the_labels_with_the_views(monkeypatch):
 
 
 def test_the_paint_darkening_darkens_the_views_it_draws(monkeypatch):
-    from meshpose.model import trainer
+    from meshpose.model import view_augmenter
 
     seen = []
-    real = trainer.augment_views
+    real = view_augmenter.augment_views
 
     def spy(images, *args, **kwargs):
         seen.append((kwargs.get("paint_ratios"), kwargs.get("alpha")))
         return real(images, *args, **kwargs)
 
-    monkeypatch.setattr(trainer, "augment_views", spy)
+    monkeypatch.setattr(view_augmenter, "augment_views", spy)
     result = small_run(paint_darken=1.0, epochs=1)
     assert all(np.isfinite(h["loss"]) for h in result.history)
     assert seen and all(r is not None and a is not None and float(r.max()) < 1.0 for r, a in seen)
