@@ -193,6 +193,7 @@ stages:
     - meshpose/model/resnet.py
     - meshpose/model/sphere_features.py
     - meshpose/model/trainer.py
+    - meshpose/model/view_augmenter.py
     - meshpose/model/view_check.py
     - meshpose/model/view_weights.py
     - meshpose/model/visual_hull.py
@@ -265,6 +266,7 @@ stages:
     - meshpose/model/resnet.py
     - meshpose/model/sphere_features.py
     - meshpose/model/trainer.py
+    - meshpose/model/view_augmenter.py
     - meshpose/model/view_check.py
     - meshpose/model/view_weights.py
     - meshpose/model/visual_hull.py
@@ -337,6 +339,7 @@ stages:
     - meshpose/model/orbit_calibration.py
     - meshpose/model/resnet.py
     - meshpose/model/trainer.py
+    - meshpose/model/view_augmenter.py
     - meshpose/model/view_check.py
     - meshpose/model/view_weights.py
     - meshpose/model/visual_hull.py
@@ -424,6 +427,7 @@ stages:
     - meshpose/model/neural_mesh.py
     - meshpose/model/resnet.py
     - meshpose/model/trainer.py
+    - meshpose/model/view_augmenter.py
     - meshpose/model/view_check.py
     - meshpose/model/view_weights.py
     - meshpose/parallel.py
