@@ -26,7 +26,7 @@ prepare:
   shape_height_sigma: 0.1
   shape_deform: 0.03
   test_occlusion: 0
-  num_train: 12
+  num_train: 24
   num_test: 40
   num_validation: 120
   image_size: 256
@@ -58,7 +58,7 @@ segment:
   remove_shadow: true
 generate:
   backend: emulator
-  num_views: 84
+  num_views: 42
   view_grid: paper
   image_size: 128
   model_dir: null

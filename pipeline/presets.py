@@ -4,7 +4,7 @@
   tests and CI (their accuracy tests state the level it reaches).
 - ``default``: the README run (minutes on a CPU), in the hard world (meshpose.synth.world: painted, augmented
   shapes, rendered photos, the emulator's failure modes).
-- ``clean``: the default sizes in the project's first, easy world: the generator's own colours, no shape
+- ``clean``: the default sizes of that world's time (12 instances × 84 views) in the project's first, easy world: the generator's own colours, no shape
   augmentation, photos from the emulator's flat renderer, an emulator without tilt, drift or hallucination (and
   the merge as the default had it until 2026-12-22: 2 fine-tune epochs, no hull alignment).
 - ``paper``: the paper's sizes (84 views, 512 px, ResNet-50, 150 instances); meant for a GPU.
@@ -40,7 +40,12 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
                      "refine_steps": 5, "overlays": 1},
     },
     "default": {
-        "generate": {"image_size": 128},
+        # twice the paper-grid instances with half their views (24 × 42 = the same 1,008 training views as 12 × 84):
+        # the paper's own ablations gain more from instances than from views (its Tables 3 and 4); chosen on the
+        # 120-photo validation split, 5 seeds: 0.779 -> 0.831 (4 seeds of 5 up), test 0.776 -> 0.804 (BENCHMARKS.md,
+        # "more instances, fewer views each")
+        "prepare": {"num_train": 24},
+        "generate": {"image_size": 128, "num_views": 42},
         "superres": {"scale": 1},
         # 6 CPU epochs: Adam at 5e-4 (not NeMo's 1e-4) converges in that budget (BENCHMARKS.md: acc30 0.90 → 1.00)
         # a quarter of the views' paint darkened (train.paint_darken): chosen on a 120-photo validation split, 5 seeds

@@ -50,10 +50,11 @@ _CPU_64PX = ("prepare.image_size=128", "generate.image_size=64", "train.image_si
              "train.icosphere_subdivisions=2", "merge.finetune_epochs=1", "merge.num_rotations=4000")
 
 BUDGETS: dict[str, Budget] = {b.name: b for b in [
-    Budget("run", "default", _COMMON, num_train=12, num_test=40, num_views=84, few_shot_k=(7, 20, 50),
-           view_counts=(1, 5, 10, 20, 84), instance_counts=(1, 5, 12, 20, 40), sigma_azimuth_deg=(0.0, 5.0, 10.0, 20.0),
-           janus_p=(0.0, 0.05, 0.2), speed_instances=12, speed_images=20, speed_repeats=3, seeds=(0, 1, 2),
-           description="the default `pipeline run` itself (preset default, 12 instances × 84 views, 40 test images), "
+    Budget("run", "default", _COMMON, num_train=24, num_test=40, num_views=42, few_shot_k=(7, 20, 50),
+           view_counts=(1, 5, 10, 20, 42, 84), instance_counts=(1, 5, 12, 24, 40),
+           sigma_azimuth_deg=(0.0, 5.0, 10.0, 20.0), janus_p=(0.0, 0.05, 0.2), speed_instances=12, speed_images=20,
+           speed_repeats=3, seeds=(0, 1, 2),
+           description="the default `pipeline run` itself (preset default, 24 instances × 42 views, 40 test images), "
                        "three seeds: about 8 minutes a run on 2 CPU cores"),
     Budget("smoke", "smoke", _COMMON + ("train.epochs=1", "merge.finetune_epochs=1", "prepare.image_size=96",
                                         "evaluate.refine_steps=3"),
