@@ -17,9 +17,9 @@ class Budget:
     name: str
     preset: str
     sets: tuple[str, ...]
-    num_train: int  # unannotated training instances (accuracy; ablation except Table 4)
+    num_train: int  # unannotated training instances (accuracy, levers; ablation except Table 4)
     num_test: int  # test images per data setting
-    num_views: int  # views per instance (accuracy; ablation except Table 3)
+    num_views: int  # views per instance (accuracy, levers; ablation except Table 3)
     few_shot_k: tuple[int, ...]
     view_counts: tuple[int, ...]  # Table 3
     instance_counts: tuple[int, ...]  # Table 4

@@ -32,9 +32,21 @@ __all__ = ["Row", "ROWS", "WORLDS", "world_sets", "run_levers", "levers_markdown
 
 @dataclass(frozen=True)
 class Row:
+    """One row: its overrides, and whether it trains on the budget's photos (``num_train``, ``num_views`` views each)
+    or, as the default did before 24 × 42, on half of them with twice the views each (at most the paper's 84): the
+    same number of training views either way."""
+
     name: str
     description: str
     sets: tuple[str, ...]
+    half_the_photos: bool = False
+
+    def size_sets(self, budget: Budget) -> list[str]:
+        """``prepare.num_train`` and ``generate.num_views`` of this row at ``budget``."""
+        if not self.half_the_photos:
+            return [f"prepare.num_train={budget.num_train}", f"generate.num_views={budget.num_views}"]
+        return [f"prepare.num_train={max(1, budget.num_train // 2)}",
+                f"generate.num_views={min(84, 2 * budget.num_views)}"]
 
 
 # each row switches one lever on over the row before; the last row is the default preset
@@ -50,24 +62,26 @@ _FAITHFUL_MERGE = ("merge.strategy=faithful", *_NO_HULLS)
 PAPER = ("train.orbit_calibration=false", *_FAITHFUL_MERGE)
 ROWS: tuple[Row, ...] = (
     Row("paper", "the paper: P_y = I (nominal LookAt poses), faithful single-anchor merge, 2 fine-tune epochs, "
-                 "the features' score alone, the one image's whole rotation aligns", PAPER),
+                 "the features' score alone, the one image's whole rotation aligns", PAPER, True),
     Row("+ orbit calibration", "each view set's input camera estimated from its silhouettes; true orbit",
-        _FAITHFUL_MERGE),
-    Row("+ robust merge", "flip-aware consensus merge against the growing category mesh", _NO_HULLS),
+        _FAITHFUL_MERGE, True),
+    Row("+ robust merge", "flip-aware consensus merge against the growing category mesh", _NO_HULLS, True),
     Row("+ hull alignment", "the merge's front/back and alignments refined by the instances' carved hulls, 10 "
-                            "fine-tune epochs", _NO_SILHOUETTE),
+                            "fine-tune epochs", _NO_SILHOUETTE, True),
     Row("+ silhouette term", "the top-k hypotheses rescored by the hulls' silhouette against the mask",
-        _SHADOW_KEPT),
-    Row("+ shadow-free masks", "segment's masks without the photos' ground shadow", _FULL_ALIGNMENT),
+        _SHADOW_KEPT, True),
+    Row("+ shadow-free masks", "segment's masks without the photos' ground shadow", _FULL_ALIGNMENT, True),
     Row("+ alignment about up", "the one annotated image fixes only the learned frame's turn about up",
-        _TILTED_FRAME),
-    Row("+ levelled frame", "the category model turned so that the instances' mean up is its up", _UNREFINED),
+        _TILTED_FRAME, True),
+    Row("+ levelled frame", "the category model turned so that the instances' mean up is its up", _UNREFINED, True),
     Row("+ silhouette refinement", "each rescored hypothesis moved by a pattern search on the features' score + "
-                                   "the silhouette term", _NO_PRIOR),
+                                   "the silhouette term", _NO_PRIOR, True),
     Row("+ elevation prior", "each hypothesis penalised by how far its camera lies outside the band of the training "
-                             "photos' elevations", _NO_DARKENING),
+                             "photos' elevations", _NO_DARKENING, True),
     Row("+ paint darkening", "a quarter of the training views' paint darkened, so light cars stand in for dark "
-                             "ones (the default)", ()),
+                             "ones", (), True),
+    Row("+ more photos, fewer views", "twice the photos with half the generated views each (the budget's sizes; "
+                                      "the default's 24 × 42 instead of 12 × 84)", ()),
 )
 WORLDS = ("hard", "clean", "cad")
 
@@ -148,8 +162,8 @@ def run_levers(budget: Budget, out: Path, rows: tuple[Row, ...], worlds: list[st
                 for seed in seeds:
                     name = f"{world}-{_slug(row.name)}-{split}-s{seed}"
                     say(f"[{world} | {row.name} | {split} | seed {seed}]")
-                    sets = list(budget.sets) + world_sets(world, cad) + list(row.sets) + [
-                        f"base.seed={seed}", f"prepare.eval_split={split}", f"prepare.num_train={budget.num_train}",
+                    sets = list(budget.sets) + world_sets(world, cad) + list(row.sets) + row.size_sets(budget) + [
+                        f"base.seed={seed}", f"prepare.eval_split={split}",
                         f"prepare.num_test={budget.num_test}", f"prepare.num_validation={budget.validation_images}"]
                     entry = {"world": world, "row": row.name, "split": split, "seed": seed, "workspace": name}
                     try:

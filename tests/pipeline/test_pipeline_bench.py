@@ -229,6 +229,23 @@ def test_levers_runs_every_world_row_split_and_seed(cli, tmp_path):
     assert _png(tmp_path / "levers.png")
 
 
+def test_the_rows_before_more_photos_train_half_the_photos_with_twice_the_views():
+    from pipeline.bench.budgets import BUDGETS
+    from pipeline.bench.levers import ROWS
+
+    run = BUDGETS["run"]
+    by_name = {r.name: r for r in ROWS}
+    assert by_name["paper"].size_sets(run) == ["prepare.num_train=12", "generate.num_views=84"]
+    assert ROWS[-1].size_sets(run) == ["prepare.num_train=24", "generate.num_views=42"]  # the default preset's
+    assert [r.name for r in ROWS if not r.half_the_photos] == [ROWS[-1].name]
+    from pipeline.params import resolve_params
+
+    default = resolve_params("default")
+    assert (default["prepare"]["num_train"], default["generate"]["num_views"]) == (run.num_train, run.num_views)
+    big = BUDGETS["full"]
+    assert by_name["paper"].size_sets(big) == [f"prepare.num_train={big.num_train // 2}", "generate.num_views=84"]
+
+
 def test_levers_cells_are_the_mean_and_std_over_seeds():
     from pipeline.bench.levers import aggregate
 
