@@ -4,9 +4,10 @@
   tests and CI (their accuracy tests state the level it reaches).
 - ``default``: the README run (minutes on a CPU), in the hard world (meshpose.synth.world: painted, augmented
   shapes, rendered photos, the emulator's failure modes).
-- ``clean``: the default sizes of that world's time (12 instances × 84 views) in the project's first, easy world: the generator's own colours, no shape
-  augmentation, photos from the emulator's flat renderer, an emulator without tilt, drift or hallucination (and
-  the merge as the default had it until 2026-12-22: 2 fine-tune epochs, no hull alignment).
+- ``clean``: the project's first, easy world at the default sizes of its time (12 instances × 84 views): the
+  generator's own colours, no shape augmentation, photos from the emulator's flat renderer, an emulator without
+  tilt, drift or hallucination (and the merge as the default had it until 2026-12-22: 2 fine-tune epochs, no hull
+  alignment).
 - ``paper``: the paper's sizes (84 views, 512 px, ResNet-50, 150 instances); meant for a GPU.
 
 Keys must exist in the section's Config (``pipeline run --preset NAME`` fails at start otherwise, listing the
