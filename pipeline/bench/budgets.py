@@ -55,7 +55,7 @@ BUDGETS: dict[str, Budget] = {b.name: b for b in [
            sigma_azimuth_deg=(0.0, 5.0, 10.0, 20.0), janus_p=(0.0, 0.05, 0.2), speed_instances=12, speed_images=20,
            speed_repeats=3, seeds=(0, 1, 2),
            description="the default `pipeline run` itself (preset default, 24 instances × 42 views, 40 test images), "
-                       "three seeds: about 8 minutes a run on 2 CPU cores"),
+                       "three seeds: about 6 minutes a run on 2 CPU cores"),
     Budget("smoke", "smoke", _COMMON + ("train.epochs=1", "merge.finetune_epochs=1", "prepare.image_size=96",
                                         "evaluate.refine_steps=3"),
            num_train=2, num_test=4, num_views=8, few_shot_k=(2, 3), view_counts=(1, 8), instance_counts=(1, 2),
