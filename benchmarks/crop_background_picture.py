@@ -41,7 +41,8 @@ def main() -> None:
     if not fronts:
         raise SystemExit(f"{args.workspace}: no test photo within 45° of the front")
     crops = tests.known_crops(estimator.camera)[fronts]
-    masks = [tests.known_masks(estimator.camera)[i] for i in fronts]
+    all_masks = tests.known_masks(estimator.camera)
+    masks = [all_masks[i] for i in fronts]
     white = whitened_crops(crops, masks)
     rows = []
     for label, images in (("as is", crops), ("white", white)):
