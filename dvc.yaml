@@ -405,6 +405,7 @@ stages:
     - meshpose/geometry/torch_pose.py
     - meshpose/imageio.py
     - meshpose/inference/__init__.py
+    - meshpose/inference/crop_consensus.py
     - meshpose/inference/elevation_prior.py
     - meshpose/inference/exported.py
     - meshpose/inference/gather.py

@@ -152,6 +152,9 @@ evaluate:
   elevation_prior_sigmas: 1.5
   crop_background: photo
   box_centre_shifts_px: [-6.0, -3.0, 0.0, 3.0, 6.0]
+  box_crop_choice: consensus
+  box_consensus_temperature: 0.1
+  box_consensus_radius_deg: 15.0
   box_pose_recrops: 0
   protocols: [zero_annotation, upper_bound]
   crop: known

@@ -35,6 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from meshpose.arrays import to_numpy
 from meshpose.backends.crop import warp_mask, whitened_crops
 from meshpose.geometry.pose import rotmat_to_pascal_pose
+from meshpose.inference.crop_consensus import consensus_choice
 from meshpose.inference.elevation_prior import ElevationPrior
 from meshpose.inference.exported import (
     ExportedModel,
@@ -150,6 +151,22 @@ class SearchSettings(BaseModel):
                     "(virtual-camera pixels; the object's origin need not project to its box's centre) and the crop "
                     "whose best hypothesis scores highest is kept (chosen on the validation split, BENCHMARKS.md "
                     "'a centre search for box crops'); [] = the box's centre only")
+    box_crop_choice: Literal["best", "consensus"] = Field(
+        "consensus", description="fast mode, box crops: which of the searched crops is kept: 'consensus' = every "
+                                 "fit with every centre shift (11 × 5 × 5 crops by default) searched, each crop "
+                                 "voting for the pose it found with weight exp((score − best) / "
+                                 "box_consensus_temperature), and of the crops that found the winning pose (within "
+                                 "box_consensus_radius_deg) the highest-scoring one "
+                                 "(meshpose.inference.crop_consensus; chosen on the validation split, BENCHMARKS.md "
+                                 "'a consensus of box crops'; about 8 × the crops of 'best'); 'best' = the fit "
+                                 "search's highest-scoring crop, then the centre search's at its fit")
+    box_consensus_temperature: float = Field(
+        0.1, gt=0, description="box_crop_choice='consensus': the score difference over which a crop's vote falls "
+                               "by e (the scores are the features' mean similarity + the silhouette and prior "
+                               "terms)")
+    box_consensus_radius_deg: float = Field(
+        15.0, gt=0, le=90, description="box_crop_choice='consensus': crops whose best poses lie within this "
+                                       "angle (degrees) vote for each other")
     box_pose_recrops: int = Field(
         0, ge=0, le=5, description="box crops (a box or a segmentation): times the crop is made again where the best "
                                    "hypothesis says the object lies — the box fitted onto the category's hulls "
@@ -379,13 +396,19 @@ class PoseEstimator:
             mask = np.asarray(object_mask, bool)
             if mask.shape != rgb.shape[:2]:
                 raise ValueError(f"object_mask is {mask.shape}, the image {rgb.shape[:2]}")
-        fit, transform, hyps = self._best_crop(rgb, box_px, mask, [(f, (0.0, 0.0)) for f in self.crop_fits], top_k)
         shifts = self.search.box_centre_shifts_px if self.search.mode == "fast" else ()  # as the fit search
-        tries = [(fit, (du, dv)) for du in shifts for dv in shifts if (du, dv) != (0.0, 0.0)]
-        if tries:
-            _, shifted, shifted_hyps = self._best_crop(rgb, box_px, mask, tries, top_k)
-            if shifted_hyps and (not hyps or shifted_hyps[0].score > hyps[0].score):
-                transform, hyps = shifted, shifted_hyps
+        if self.search.box_crop_choice == "consensus" and self.search.mode == "fast":
+            steps = sorted({0.0, *shifts})
+            tries = [(f, (du, dv)) for f in self.crop_fits for du in steps for dv in steps]
+            fit, transform, hyps = self._consensus_crop(rgb, box_px, mask, tries, top_k)
+        else:
+            fit, transform, hyps = self._best_crop(rgb, box_px, mask, [(f, (0.0, 0.0)) for f in self.crop_fits],
+                                                   top_k)
+            tries = [(fit, (du, dv)) for du in shifts for dv in shifts if (du, dv) != (0.0, 0.0)]
+            if tries:
+                _, shifted, shifted_hyps = self._best_crop(rgb, box_px, mask, tries, top_k)
+                if shifted_hyps and (not hyps or shifted_hyps[0].score > hyps[0].score):
+                    transform, hyps = shifted, shifted_hyps
         for _ in range(self.search.box_pose_recrops if self.model.hulls else 0):
             fitted = self._pose_fitted(hyps[0].rotation, box_px) if hyps else None
             if fitted is None:
@@ -404,12 +427,32 @@ class PoseEstimator:
         refinement is left out unless ``refine``: a box crop's centre and scale are guesses, and the hulls' outline
         fitted to a mask a few pixels off tilts the pose (BENCHMARKS.md, "a silhouette refinement": box crops lose
         with it); a pose-fitted crop (``box_pose_recrops``) is refined."""
+        transforms, per_crop = self._searched_crops(rgb, box_px, mask, tries, top_k, refine)
+        best = max(range(len(per_crop)), key=lambda i: per_crop[i][0].score if per_crop[i] else -np.inf)
+        return tries[best][0], transforms[best], per_crop[best]
+
+    def _consensus_crop(self, rgb: np.ndarray, box_px: Box, mask: np.ndarray | None,
+                        tries: list[tuple[float, tuple[float, float]]], top_k: int):
+        """As :meth:`_best_crop`, the crop kept by :func:`consensus_choice` (the pose most crops found, weighted by
+        their scores) instead of the highest score."""
+        transforms, per_crop = self._searched_crops(rgb, box_px, mask, tries, top_k, refine=False)
+        found = [i for i, hyps in enumerate(per_crop) if hyps]
+        if not found:
+            return tries[0][0], transforms[0], per_crop[0]
+        pick = found[consensus_choice(np.stack([per_crop[i][0].rotation for i in found]),
+                                      np.array([per_crop[i][0].score for i in found]),
+                                      self.search.box_consensus_temperature, self.search.box_consensus_radius_deg)]
+        return tries[pick][0], transforms[pick], per_crop[pick]
+
+    def _searched_crops(self, rgb: np.ndarray, box_px: Box, mask: np.ndarray | None,
+                        tries: list[tuple[float, tuple[float, float]]], top_k: int, refine: bool):
+        """The crops of ``box_px`` made with each (fit, centre shift in crop pixels) of ``tries``, searched: (their
+        original → crop transforms, their hypotheses, best first)."""
         candidates = [crop_object(rgb, box_px, self.camera, fit, shift) for fit, shift in tries]
         crop_masks = None if mask is None else \
             np.stack([warp_mask(mask, transform, self.camera.image_size) for _, transform in candidates])
         per_crop = self.estimate_crops(np.stack([crop for crop, _ in candidates]), top_k, crop_masks, refine=refine)
-        best = max(range(len(per_crop)), key=lambda i: per_crop[i][0].score if per_crop[i] else -np.inf)
-        return tries[best][0], candidates[best][1], per_crop[best]
+        return [transform for _, transform in candidates], per_crop
 
     def _pose_fitted(self, rotation: np.ndarray, box_px: Box) -> tuple[float, tuple[float, float]] | None:
         """The (fit, centre shift) of :func:`crop_object` that lays ``box_px`` (the object's box in the photo) onto

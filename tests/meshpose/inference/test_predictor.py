@@ -170,9 +170,12 @@ def test_load_takes_a_workspace_root_and_checks_the_grid_camera(workspace):
         PoseEstimator.load(workspace, grid=COARSE, crop_fit=[])
 
 
-def test_fit_search_keeps_the_crop_whose_best_hypothesis_scores_highest(estimator, workspace, test_rows, monkeypatch):
+def test_fit_search_keeps_the_crop_whose_best_hypothesis_scores_highest(workspace, test_rows, monkeypatch):
+    """box_crop_choice='best': the fit search's crops in one call, the highest-scoring one kept."""
     from meshpose.inference.locate import FIT_SEARCH
+    from meshpose.inference.predictor import SearchSettings
 
+    estimator = PoseEstimator.load(workspace, SearchSettings(box_crop_choice="best"), grid=COARSE, refine_steps=5)
     assert estimator.crop_fits == FIT_SEARCH  # fast mode searches by default
     real = PoseEstimator.estimate_crops
     seen = []
@@ -194,7 +197,8 @@ def test_fit_search_keeps_the_crop_whose_best_hypothesis_scores_highest(estimato
     x0, y0, x1, y1 = pred.crop.box
     assert pred.crop.transform.scale == pytest.approx(FIT_SEARCH[3] * estimator.camera.image_size
                                                       / max(x1 - x0, y1 - y0))
-    single = PoseEstimator.load(workspace, grid=COARSE, refine_steps=5, crop_fit=0.78)
+    single = PoseEstimator.load(workspace, SearchSettings(box_crop_choice="best"), grid=COARSE, refine_steps=5,
+                                crop_fit=0.78)
     seen.clear()
     assert single.crop_fits == (0.78,) and single.estimate(image).crop.fit == 0.78
     assert seen[0] == 1
@@ -207,7 +211,7 @@ def test_centre_shifts_keep_the_shifted_crop_only_when_it_scores_higher(workspac
     beats it."""
     from meshpose.inference.predictor import SearchSettings
 
-    search = SearchSettings(box_centre_shifts_px=(-3.0, 0.0, 3.0), refine_steps=5)
+    search = SearchSettings(box_centre_shifts_px=(-3.0, 0.0, 3.0), refine_steps=5, box_crop_choice="best")
     estimator = PoseEstimator.load(workspace, search, grid=COARSE, crop_fit=(0.7, 0.8))
     real = PoseEstimator.estimate_crops
     calls = []
@@ -246,6 +250,44 @@ def test_centre_shifts_keep_the_shifted_crop_only_when_it_scores_higher(workspac
     reference = PoseEstimator.load(workspace, search.model_copy(update={"mode": "reference", "reference_steps": 0}))
     reference.estimate(image, top_k=1)
     assert calls == [1]
+
+
+def test_the_consensus_crop_choice_searches_every_fit_and_shift_and_keeps_the_crops_agreed_pose(
+        workspace, test_rows, monkeypatch):
+    """box_crop_choice='consensus': every fit × every (du, dv) pair searched in one call; the crop kept is the
+    best-scoring of those whose best pose the most (score-weighted) crops found, not the single highest score,
+    which 'best' keeps."""
+    from meshpose.inference.predictor import SearchSettings
+
+    search = SearchSettings(box_centre_shifts_px=(-3.0, 0.0, 3.0), refine_steps=5, box_crop_choice="consensus")
+    estimator = PoseEstimator.load(workspace, search, grid=COARSE, crop_fit=(0.7, 0.8))
+    real = PoseEstimator.estimate_crops
+    calls = []
+    agreed, odd = pascal_pose_to_rotmat(0.5, 0.2, 0.0), pascal_pose_to_rotmat(0.5 + np.pi, 0.2, 0.0)
+
+    def voted(self, crops, top_k=3, masks=None, refine=True):
+        out = real(self, crops, top_k, masks, refine)
+        calls.append(len(crops))
+        # every crop finds the agreed pose at 1.0 + i/1000, except crop 4, which finds the turned one at 1.05: the
+        # highest score, but within the default temperature (0.1) of the 17 others
+        return [[type(h)(odd if i == 4 else agreed, h.azimuth, h.elevation, h.theta, 1.05 if i == 4 else 1 + i / 1e3)
+                 for h in hyps[:1]] for i, hyps in enumerate(out)]
+
+    monkeypatch.setattr(PoseEstimator, "estimate_crops", voted)
+    image = cv2.cvtColor(cv2.imread(str(workspace / test_rows[0].path)), cv2.COLOR_BGR2RGB)
+    pred = estimator.estimate(image)
+    assert calls == [2 * 9]
+    np.testing.assert_allclose(pred.hypotheses[0].rotation, agreed)
+    # the last crop (fit 0.8, shift (3, 3)) scores highest among the agreeing ones
+    S = estimator.camera.image_size
+    x0, y0, x1, y1 = pred.crop.box
+    assert pred.crop.fit == 0.8 and pred.hypotheses[0].score == pytest.approx(1.017)
+    np.testing.assert_allclose(pred.crop.transform.apply([(x0 + x1) / 2, (y0 + y1) / 2]), [S / 2 - 3, S / 2 - 3])
+
+    calls.clear()  # the highest score alone: the odd crop (the fit search's first fit, unshifted)
+    best = PoseEstimator.load(workspace, search.model_copy(update={"box_crop_choice": "best"}), grid=COARSE,
+                              crop_fit=(0.7, 0.8))
+    np.testing.assert_allclose(best.estimate(image).hypotheses[0].rotation, odd)
 
 
 def test_a_pose_fitted_recrop_lays_the_box_onto_the_hulls_at_the_best_pose(workspace, test_rows, monkeypatch):
