@@ -120,9 +120,11 @@ def predict(
     device: Annotated[str, typer.Option(help="'cpu', 'cuda' or 'auto'")] = "cpu",
     crop_fit: Annotated[str | None, typer.Option(
         "--crop-fit", metavar="F[,F...]",
-        help="the box's long side as a fraction of the crop; several: try each, keep the best-scoring crop "
-             "(default: 0.50…0.90 in fast mode, 0.78 in reference mode); in fast mode the crop's centre is "
-             "then searched too (evaluate.box_centre_shifts_px of the model's run)")] = None,
+        help="the box's long side as a fraction of the crop; several: try each (default: 0.50…0.90 in fast "
+             "mode, 0.78 in reference mode); in fast mode the crop's centre is searched too "
+             "(evaluate.box_centre_shifts_px of the model's run) and the crop kept as its "
+             "evaluate.box_crop_choice says: the best-scoring crop of the pose most crops found (consensus), or "
+             "the best-scoring crop (best)")] = None,
 ) -> None:
     from pipeline.cli import guarded
 

@@ -6,11 +6,11 @@
 2. **crop**: centred on the box centre, the box's long side scaled to a fraction ("fit") of the virtual
    camera's image, white outside the photo, anti-aliased when downscaling (``meshpose.backends.crop``); the
    background inside the crop is kept. A box's size depends on the viewpoint (a car seen from the front has a
-   shorter box than from the side), so the predictor tries every fit of :data:`FIT_SEARCH` and keeps the crop
-   whose best hypothesis scores highest; :data:`CROP_FIT` (200/256, the fit of the training crops) is the
-   single fit. Nor does the object's origin, which the model's views are centred on, project to its box's
-   centre; ``SearchSettings.box_centre_shifts_px`` makes the predictor also try crops whose centre is shifted from
-   the box's (``crop_object``'s ``shift_px``) at the chosen fit.
+   shorter box than from the side), so the predictor tries every fit of :data:`FIT_SEARCH`; :data:`CROP_FIT`
+   (200/256, the fit of the training crops) is the single fit. Nor does the object's origin, which the model's
+   views are centred on, project to its box's centre; ``SearchSettings.box_centre_shifts_px`` makes the
+   predictor also try crops whose centre is shifted from the box's (``crop_object``'s ``shift_px``).
+   ``SearchSettings.box_crop_choice`` says which crop is kept (``meshpose.inference.predictor``).
 """
 
 from __future__ import annotations
