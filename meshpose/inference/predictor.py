@@ -150,7 +150,8 @@ class SearchSettings(BaseModel):
                     "fit search, the crop's centre is also moved by every (du, dv) pair of these shifts "
                     "(virtual-camera pixels; the object's origin need not project to its box's centre) and the crop "
                     "whose best hypothesis scores highest is kept (chosen on the validation split, BENCHMARKS.md "
-                    "'a centre search for box crops'); [] = the box's centre only")
+                    "'a centre search for box crops'); with box_crop_choice='consensus' every pair at every fit, "
+                    "the crop kept by the vote; [] = the box's centre only")
     box_crop_choice: Literal["best", "consensus"] = Field(
         "consensus", description="fast mode, box crops: which of the searched crops is kept: 'consensus' = every "
                                  "fit with every centre shift (11 × 5 × 5 crops by default) searched, each crop "
