@@ -30,9 +30,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 
-from meshpose.backends.crop import CropTransform, warp_mask  # noqa: E402
+from meshpose.backends.crop import CropTransform  # noqa: E402
 from meshpose.inference.crop_consensus import consensus_choice  # noqa: E402
-from meshpose.inference.locate import FIT_SEARCH, crop_object  # noqa: E402
+from meshpose.inference.locate import FIT_SEARCH  # noqa: E402
 from meshpose.inference.model import load_category_model  # noqa: E402
 from meshpose.inference.predictor import PoseEstimator, SearchSettings  # noqa: E402
 from meshpose.metrics import acc30_over_aligners, oracle_alignment, rotation_errors_deg  # noqa: E402
@@ -51,7 +51,6 @@ def crop_grid_hypotheses(ws: Workspace, seed: int) -> dict[str, np.ndarray]:
     tests = test_set(ws, params["base"]["category"])
     estimator = PoseEstimator(load_category_model(model_folder(ws, "merge")),
                               SearchSettings.from_section(params["evaluate"]))
-    S = estimator.camera.image_size
     shifts = estimator.search.box_centre_shifts_px
     tries = [(f, (du, dv)) for f in FIT_SEARCH for du in shifts for dv in shifts]
     CR = np.full((len(tests), len(tries), 3, 3, 3), np.nan)
@@ -64,9 +63,7 @@ def crop_grid_hypotheses(ws: Workspace, seed: int) -> dict[str, np.ndarray]:
         ok[i] = True
         image = t.load()
         mask = t.segment_mask(CropTransform(1.0, 0.0, 0.0), image.shape[:2])
-        crops = [crop_object(image, tuple(t.segment.box), estimator.camera, f, s) for f, s in tries]
-        masks = np.stack([warp_mask(mask, transform, S) for _, transform in crops])
-        per_crop = estimator.estimate_crops(np.stack([c for c, _ in crops]), 3, masks, refine=False)
+        _, per_crop = estimator.searched_crops(image, tuple(t.segment.box), mask, tries, 3, refine=False)
         for j, hyps in enumerate(per_crop):
             for k, h in enumerate(hyps[:3]):
                 CR[i, j, k], Cs[i, j, k] = h.rotation, h.score

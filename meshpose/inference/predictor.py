@@ -428,7 +428,7 @@ class PoseEstimator:
         refinement is left out unless ``refine``: a box crop's centre and scale are guesses, and the hulls' outline
         fitted to a mask a few pixels off tilts the pose (BENCHMARKS.md, "a silhouette refinement": box crops lose
         with it); a pose-fitted crop (``box_pose_recrops``) is refined."""
-        transforms, per_crop = self._searched_crops(rgb, box_px, mask, tries, top_k, refine)
+        transforms, per_crop = self.searched_crops(rgb, box_px, mask, tries, top_k, refine)
         best = max(range(len(per_crop)), key=lambda i: per_crop[i][0].score if per_crop[i] else -np.inf)
         return tries[best][0], transforms[best], per_crop[best]
 
@@ -436,7 +436,7 @@ class PoseEstimator:
                         tries: list[tuple[float, tuple[float, float]]], top_k: int):
         """As :meth:`_best_crop`, the crop kept by :func:`consensus_choice` (the pose most crops found, weighted by
         their scores) instead of the highest score."""
-        transforms, per_crop = self._searched_crops(rgb, box_px, mask, tries, top_k, refine=False)
+        transforms, per_crop = self.searched_crops(rgb, box_px, mask, tries, top_k, refine=False)
         found = [i for i, hyps in enumerate(per_crop) if hyps]
         if not found:
             return tries[0][0], transforms[0], per_crop[0]
@@ -445,10 +445,11 @@ class PoseEstimator:
                                       self.search.box_consensus_temperature, self.search.box_consensus_radius_deg)]
         return tries[pick][0], transforms[pick], per_crop[pick]
 
-    def _searched_crops(self, rgb: np.ndarray, box_px: Box, mask: np.ndarray | None,
+    def searched_crops(self, rgb: np.ndarray, box_px: Box, mask: np.ndarray | None,
                         tries: list[tuple[float, tuple[float, float]]], top_k: int, refine: bool):
-        """The crops of ``box_px`` made with each (fit, centre shift in crop pixels) of ``tries``, searched: (their
-        original → crop transforms, their hypotheses, best first)."""
+        """The crops of ``box_px`` (original pixels of the (H, W, 3) uint8 ``rgb``) made with each (fit, centre shift in
+        crop pixels) of ``tries``, each searched as :meth:`estimate_crops` searches (``mask``: (H, W) bool, warped
+        into each crop): (their original → crop transforms, their hypotheses, best first)."""
         candidates = [crop_object(rgb, box_px, self.camera, fit, shift) for fit, shift in tries]
         crop_masks = None if mask is None else \
             np.stack([warp_mask(mask, transform, self.camera.image_size) for _, transform in candidates])
