@@ -39,7 +39,7 @@ class Row:
     name: str
     description: str
     sets: tuple[str, ...]
-    half_the_photos: bool = False
+    half_the_photos: bool = True
 
     def size_sets(self, budget: Budget) -> list[str]:
         """``prepare.num_train`` and ``generate.num_views`` of this row at ``budget``."""
@@ -62,26 +62,26 @@ _FAITHFUL_MERGE = ("merge.strategy=faithful", *_NO_HULLS)
 PAPER = ("train.orbit_calibration=false", *_FAITHFUL_MERGE)
 ROWS: tuple[Row, ...] = (
     Row("paper", "the paper: P_y = I (nominal LookAt poses), faithful single-anchor merge, 2 fine-tune epochs, "
-                 "the features' score alone, the one image's whole rotation aligns", PAPER, True),
+                 "the features' score alone, the one image's whole rotation aligns", PAPER),
     Row("+ orbit calibration", "each view set's input camera estimated from its silhouettes; true orbit",
-        _FAITHFUL_MERGE, True),
-    Row("+ robust merge", "flip-aware consensus merge against the growing category mesh", _NO_HULLS, True),
+        _FAITHFUL_MERGE),
+    Row("+ robust merge", "flip-aware consensus merge against the growing category mesh", _NO_HULLS),
     Row("+ hull alignment", "the merge's front/back and alignments refined by the instances' carved hulls, 10 "
-                            "fine-tune epochs", _NO_SILHOUETTE, True),
+                            "fine-tune epochs", _NO_SILHOUETTE),
     Row("+ silhouette term", "the top-k hypotheses rescored by the hulls' silhouette against the mask",
-        _SHADOW_KEPT, True),
-    Row("+ shadow-free masks", "segment's masks without the photos' ground shadow", _FULL_ALIGNMENT, True),
+        _SHADOW_KEPT),
+    Row("+ shadow-free masks", "segment's masks without the photos' ground shadow", _FULL_ALIGNMENT),
     Row("+ alignment about up", "the one annotated image fixes only the learned frame's turn about up",
-        _TILTED_FRAME, True),
-    Row("+ levelled frame", "the category model turned so that the instances' mean up is its up", _UNREFINED, True),
+        _TILTED_FRAME),
+    Row("+ levelled frame", "the category model turned so that the instances' mean up is its up", _UNREFINED),
     Row("+ silhouette refinement", "each rescored hypothesis moved by a pattern search on the features' score + "
-                                   "the silhouette term", _NO_PRIOR, True),
+                                   "the silhouette term", _NO_PRIOR),
     Row("+ elevation prior", "each hypothesis penalised by how far its camera lies outside the band of the training "
-                             "photos' elevations", _NO_DARKENING, True),
+                             "photos' elevations", _NO_DARKENING),
     Row("+ paint darkening", "a quarter of the training views' paint darkened, so light cars stand in for dark "
-                             "ones", (), True),
+                             "ones", ()),
     Row("+ more photos, fewer views", "twice the photos with half the generated views each (the budget's sizes; "
-                                      "the default's 24 × 42 instead of 12 × 84)", ()),
+                                      "the default's 24 × 42 instead of 12 × 84)", (), half_the_photos=False),
 )
 WORLDS = ("hard", "clean", "cad")
 
