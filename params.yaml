@@ -60,6 +60,7 @@ generate:
   backend: emulator
   num_views: 42
   view_grid: paper
+  view_subset: spread
   image_size: 128
   model_dir: null
   steps: 50

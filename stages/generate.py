@@ -47,6 +47,11 @@ class Config(StageConfig):
         "paper", description="Δaz of the 12×7 grid: 'paper' = 0, ±15, ±30, ±45, ±60, ±90, 180 (11 of 12 within "
                              "±90° of the input); 'orbit' = every 30° around the whole orbit (more views of the "
                              "far side, where Zero-1-to-3 flips and hallucinates)")
+    view_subset: Literal["spread", "balanced"] = Field(
+        "spread", description="which views of the grid num_views < 84 keeps: 'spread' = evenly spaced indices of "
+                              "the elevation-major grid (at 42: Δaz ≤ 0 only at Δel 0, ±15; Δaz > 0 only at ±30, "
+                              "±45); 'balanced' = as many views per elevation, evenly spaced azimuths, every other "
+                              "elevation shifted half a step (at 42: every side at every elevation band)")
     image_size: int = Field(128, ge=16, description="generated view side, pixels (Zero-1-to-3: 256)")
     model_dir: str | None = Field(None, description="zero123_onnx: the exported model folder")
     steps: int = Field(50, ge=1, description="zero123_onnx: DDIM steps")
@@ -83,7 +88,7 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     segments_table = ws.stage_dir("segment") / "segments.parquet"
     objects = training_segments(ws)
     require_usable(STAGE, len(objects), "segmented training objects")
-    deltas = paper_view_grid_deg(cfg.num_views, cfg.view_grid)
+    deltas = paper_view_grid_deg(cfg.num_views, cfg.view_grid, cfg.view_subset)
     if cfg.backend == "zero123_onnx" and not cfg.model_dir:
         raise ConfigError("generate.backend = 'zero123_onnx' needs generate.model_dir (an exported model folder; "
                           "see `pipeline export zero123`)")

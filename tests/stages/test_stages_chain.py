@@ -186,6 +186,28 @@ def test_a_flattened_proxy_and_twin_negatives_reach_every_model_and_the_evaluati
     assert {"zero_annotation", "upper_bound"} <= set(metrics)
 
 
+def test_the_balanced_view_subset_reaches_the_view_sets(chain, tmp_path):
+    import shutil
+
+    from meshpose.geometry.views import paper_view_grid_deg
+    from pipeline.params import resolve_params
+    from stages import generate
+    from stages.base import Workspace
+    from stages.catalog.views import view_sets
+
+    ws, params, _ = chain
+    copy = Workspace(tmp_path / "ws")
+    shutil.copytree(ws.root / "artifacts", copy.root / "artifacts")
+    generate.run(resolve_params("smoke", ["generate.view_subset=balanced"]), copy)
+    n = params["generate"]["num_views"]
+    assert n < 84
+    for spread, balanced in zip(view_sets(ws, "generate").values(), view_sets(copy, "generate").values(),
+                                strict=True):
+        np.testing.assert_array_equal(spread.deltas_deg, paper_view_grid_deg(n))
+        np.testing.assert_array_equal(balanced.deltas_deg, paper_view_grid_deg(n, subset="balanced"))
+        assert balanced.images(copy).shape == spread.images(ws).shape
+
+
 def test_the_orbit_view_grid_reaches_the_view_sets(chain, tmp_path):
     import shutil
 
