@@ -1,6 +1,6 @@
 """How the crop kept among a box's crops moves zero-annotation accuracy from box crops (what `pipeline predict` sees).
 
-    python benchmarks/box_crop_choice.py WS:SEED [WS:SEED ...] [--cache DIR]
+    python benchmarks/box_crop_choice.py WS:SEED [WS:SEED ...] [--cache DIR] [--set evaluate.KEY=VALUE ...]
 
 WS: a default run's workspace (its `artifacts/merge` model, segment's boxes and masks of its evaluation photos);
 SEED: its `base.seed`. For every evaluation photo each crop of the predictor's grid — every fit of `FIT_SEARCH`
@@ -12,11 +12,17 @@ rule chooses one crop per photo from the same hypotheses:
   that fit; a shifted crop wins only by scoring higher);
 - `highest`: the highest score of all 275 crops;
 - `consensus T r`: `meshpose.inference.crop_consensus.consensus_choice` over all 275 with temperature T and radius r°
-  (`box_crop_choice='consensus'`).
+  (`box_crop_choice='consensus'`);
+- `consensus ... shifts S`: the default T and r over the crops whose shifts are all in S only (`--subsets`: 0 and
+  ± 6, ± 3, or 0 alone by default) — what the predictor
+  searches and votes over with `box_centre_shifts_px=S` (each crop is searched on its own, so the cached subset is
+  exactly that run's): fewer crops, less time (`benchmarks/predict_centre_search_timing.py` times them).
 
 Printed per rule: zero-annotation Acc30 averaged over every aligner (one-image alignment about up, evaluate's
 default) per workspace and their mean, and under the least-squares alignment Acc30, Acc10 and the median error
-(a diagnostic). Reads the evaluation photos' ground truth to score them, nothing else.
+(a diagnostic). Reads the evaluation photos' ground truth to score them, nothing else. `--set` overrides the default
+preset's settings before the crops are searched (another `evaluate.box_centre_shifts_px` grid, say); a cache holds
+one grid's hypotheses, so give each setting its own DIR.
 """
 
 from __future__ import annotations
@@ -42,12 +48,18 @@ from stages.catalog.models import model_folder  # noqa: E402
 from stages.catalog.test_split import test_set  # noqa: E402
 
 RULES = [("best", None), ("highest", None)] + [("consensus", (t, r)) for t in (0.05, 0.1, 0.2) for r in (10, 15, 20)]
+DEFAULT = SearchSettings()
 
 
-def crop_grid_hypotheses(ws: Workspace, seed: int) -> dict[str, np.ndarray]:
+def shift_subset(magnitudes: str) -> tuple[float, ...]:
+    """'M,M,...' (pixels) → the centre shifts 0 and ± each M, sorted."""
+    return tuple(sorted({0.0} | {sign * float(m) for m in magnitudes.split(",") for sign in (-1, 1)}))
+
+
+def crop_grid_hypotheses(ws: Workspace, seed: int, overrides: list[str] = ()) -> dict[str, np.ndarray]:
     """Every evaluation photo's crops searched: ``CR`` (N, C, 3, 3, 3) top-3 rotations, ``Cs`` (N, C, 3) their
     scores (−inf where missing), ``tries`` (C, 3) (fit, du, dv), ``Rgt`` (N, 3, 3), ``ok`` (N,) segmented."""
-    params = resolve_params("default", [f"base.seed={seed}"])
+    params = resolve_params("default", [f"base.seed={seed}", *overrides])
     tests = test_set(ws, params["base"]["category"])
     estimator = PoseEstimator(load_category_model(model_folder(ws, "merge")),
                               SearchSettings.from_section(params["evaluate"]))
@@ -86,7 +98,9 @@ def chosen_rotations(d: dict[str, np.ndarray], rule: str, arg) -> np.ndarray:
         elif rule == "highest":
             pick = int(np.argmax(scores[i]))
         else:
-            pick = consensus_choice(rotations[i], scores[i], *arg)
+            among = np.arange(len(tries)) if len(arg) == 2 else \
+                np.flatnonzero(np.isin(tries[:, 1], arg[2]) & np.isin(tries[:, 2], arg[2]))
+            pick = among[consensus_choice(rotations[i, among], scores[i, among], *arg[:2])]
         out[i] = rotations[i, pick]
     return out
 
@@ -105,6 +119,11 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("runs", nargs="+", metavar="WS:SEED")
     ap.add_argument("--cache", type=Path, default=Path("box_crop_choice_cache"))
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="a setting of the default preset changed before searching (repeatable)")
+    ap.add_argument("--subsets", nargs="*", default=["6", "3", "0"], metavar="M,M,...",
+                    help="consensus rows over the crops whose shifts are 0 and ± these pixels only (those the cache "
+                         "holds)")
     args = ap.parse_args()
     args.cache.mkdir(parents=True, exist_ok=True)
     data = []
@@ -113,12 +132,16 @@ def main() -> None:
         ws = Workspace(Path(path))
         cached = args.cache / f"{ws.root.name}.npz"
         if not cached.exists():
-            np.savez(cached, **crop_grid_hypotheses(ws, int(seed)))
+            np.savez(cached, **crop_grid_hypotheses(ws, int(seed), args.overrides))
         data.append(dict(np.load(cached, allow_pickle=False)))
-    for rule, arg in RULES:
+    consensus = (DEFAULT.box_consensus_temperature, DEFAULT.box_consensus_radius_deg)
+    cached_shifts = set(np.unique(data[0]["tries"][:, 1]).tolist())
+    subsets = [kept for kept in map(shift_subset, args.subsets) if set(kept) <= cached_shifts]
+    for rule, arg in RULES + [("consensus", (*consensus, kept)) for kept in subsets]:
         rows = np.array([scored(d, chosen_rotations(d, rule, arg)) for d in data])
-        label = rule if arg is None else f"{rule} T={arg[0]} r={arg[1]}"
-        print(f"{label:26s} over aligners {' / '.join(f'{x:.3f}' for x in rows[:, 0])} mean {rows[:, 0].mean():.3f}"
+        label = rule if arg is None else f"{rule} T={arg[0]} r={arg[1]}" + \
+            (f" shifts={list(arg[2])}" if len(arg) == 3 else "")
+        print(f"{label:50s} over aligners {' / '.join(f'{x:.3f}' for x in rows[:, 0])} mean {rows[:, 0].mean():.3f}"
               f" | least squares Acc30 {rows[:, 1].mean():.3f} Acc10 {rows[:, 2].mean():.3f} median "
               f"{rows[:, 3].mean():.1f}", flush=True)
 

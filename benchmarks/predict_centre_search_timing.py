@@ -1,8 +1,9 @@
 """Seconds per photo of `PoseEstimator.estimate` (what `pipeline predict` runs: segmentation, the fit search's crops,
 the encoder, the searches, the silhouette term) without and with the centre search for box crops, and with the
-consensus crop choice (`box_crop_choice='consensus'`: every fit with every centre shift).
+consensus crop choice (`box_crop_choice='consensus'`: every fit with every centre shift), with the default shifts
+and with fewer (`--consensus-shifts`: each value one row, the magnitudes M,M,... giving the shifts −M…, 0, …M).
 
-    python benchmarks/predict_centre_search_timing.py WORKSPACE [--images N]
+    python benchmarks/predict_centre_search_timing.py WORKSPACE [--images N] [--consensus-shifts 6 3 0 ...]
 
 WORKSPACE: a default run's workspace (its test photos and `artifacts/merge`). No ground truth is read.
 """
@@ -25,12 +26,19 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("workspace", type=Path)
     ap.add_argument("--images", type=int, default=None, help="time the first N test photos only (default: all)")
+    ap.add_argument("--consensus-shifts", nargs="*", default=[], metavar="M,M,...",
+                    help="more consensus rows, each with box_centre_shifts_px = 0 and ± these pixels (6 → −6, 0, 6)")
     args = ap.parse_args()
     images = [t.load() for t in test_set(Workspace(args.workspace), "car", args.images).images]
     shifts = SearchSettings().box_centre_shifts_px
-    for label, search in [("box_centre_shifts_px []", SearchSettings(box_centre_shifts_px=(), box_crop_choice="best")),
-                          (f"box_centre_shifts_px {list(shifts)}", SearchSettings(box_crop_choice="best")),
-                          ("box_crop_choice consensus", SearchSettings(box_crop_choice="consensus"))]:
+    rows = [("box_centre_shifts_px []", SearchSettings(box_centre_shifts_px=(), box_crop_choice="best")),
+            (f"box_centre_shifts_px {list(shifts)}", SearchSettings(box_crop_choice="best")),
+            ("box_crop_choice consensus", SearchSettings(box_crop_choice="consensus"))]
+    for magnitudes in args.consensus_shifts:
+        kept = sorted({0.0} | {sign * float(m) for m in magnitudes.split(",") for sign in (-1, 1)})
+        rows.append((f"box_crop_choice consensus, box_centre_shifts_px {kept}",
+                     SearchSettings(box_crop_choice="consensus", box_centre_shifts_px=tuple(kept))))
+    for label, search in rows:
         estimator = PoseEstimator.load(args.workspace / "artifacts" / "merge", search)
         estimator.estimate(images[0])  # warm-up: first calls allocate
         started = time.perf_counter()
