@@ -17,6 +17,7 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+from benchmarks.box_crop_choice import shift_subset  # noqa: E402
 from meshpose.inference.predictor import PoseEstimator, SearchSettings  # noqa: E402
 from stages.base import Workspace  # noqa: E402
 from stages.catalog.test_split import test_set  # noqa: E402
@@ -35,9 +36,9 @@ def main() -> None:
             (f"box_centre_shifts_px {list(shifts)}", SearchSettings(box_crop_choice="best")),
             ("box_crop_choice consensus", SearchSettings(box_crop_choice="consensus"))]
     for magnitudes in args.consensus_shifts:
-        kept = sorted({0.0} | {sign * float(m) for m in magnitudes.split(",") for sign in (-1, 1)})
-        rows.append((f"box_crop_choice consensus, box_centre_shifts_px {kept}",
-                     SearchSettings(box_crop_choice="consensus", box_centre_shifts_px=tuple(kept))))
+        kept = shift_subset(magnitudes)
+        rows.append((f"box_crop_choice consensus, box_centre_shifts_px {list(kept)}",
+                     SearchSettings(box_crop_choice="consensus", box_centre_shifts_px=kept)))
     for label, search in rows:
         estimator = PoseEstimator.load(args.workspace / "artifacts" / "merge", search)
         estimator.estimate(images[0])  # warm-up: first calls allocate

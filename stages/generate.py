@@ -49,9 +49,9 @@ class Config(StageConfig):
                              "far side, where Zero-1-to-3 flips and hallucinates)")
     view_subset: Literal["spread", "balanced"] = Field(
         "spread", description="which views of the grid num_views < 84 keeps: 'spread' = evenly spaced indices of "
-                              "the elevation-major grid (at 42: Δaz ≤ 0 only at Δel 0, ±15; Δaz > 0 only at ±30, "
-                              "±45); 'balanced' = as many views per elevation, evenly spaced azimuths, every other "
-                              "elevation shifted half a step (at 42: every side at every elevation band)")
+                              "the elevation-major grid (at 42: Δaz ≤ 0 only at Δel 0, ±15; Δaz > 0 mostly at "
+                              "±30, ±45); 'balanced' = as many views per elevation, evenly spaced azimuths, every "
+                              "other elevation shifted half a step (at 42: every side at every elevation band)")
     image_size: int = Field(128, ge=16, description="generated view side, pixels (Zero-1-to-3: 256)")
     model_dir: str | None = Field(None, description="zero123_onnx: the exported model folder")
     steps: int = Field(50, ge=1, description="zero123_onnx: DDIM steps")

@@ -42,8 +42,9 @@ def paper_view_grid_deg(num_views: int = 84, azimuths: str = "paper", subset: st
         azimuths: 'paper' = the paper's Δaz (0, ±15, ±30, ±45, ±60, ±90, 180); 'orbit' = 12 Δaz every 30° around
             the whole orbit, with the paper's Δel (:data:`VIEW_GRIDS`).
         subset: how a subset is taken (:data:`VIEW_SUBSETS`). 'spread' = evenly spaced indices of the
-            elevation-major grid; with 42 views that keeps only Δaz ≤ 0 at Δel 0 and ±15 and only Δaz > 0 (with
-            180°) at Δel ±30 and ±45, so each side of an object is seen from one band of elevations.
+            elevation-major grid; with 42 views that keeps only Δaz ≤ 0 at Δel 0 and ±15 and mostly Δaz > 0 (with
+            180°) at Δel ±30 and ±45 (Δel 30 keeps 0, −15, −30 too), so each side of an object is seen from one
+            band of elevations.
             'balanced' = the views split evenly over the 7 elevations, and in each elevation evenly spaced
             azimuths in the order of their value, every other elevation (by |Δel|) shifted by half a step; with
             42 views Δel 0 and ±30 keep Δaz 0, ±30, ±60, 180 and Δel ±15 and ±45 keep ±15, ±45, ±90 — every side
