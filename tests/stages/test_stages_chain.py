@@ -186,10 +186,10 @@ def test_a_flattened_proxy_and_twin_negatives_reach_every_model_and_the_evaluati
     assert {"zero_annotation", "upper_bound"} <= set(metrics)
 
 
-def test_the_balanced_view_subset_reaches_the_view_sets(chain, tmp_path):
+def _view_sets_regenerated(chain, tmp_path, override: str):
+    """(the chain's view sets, a copy's view sets generated again with ``override``, the copy, num_views)."""
     import shutil
 
-    from meshpose.geometry.views import paper_view_grid_deg
     from pipeline.params import resolve_params
     from stages import generate
     from stages.base import Workspace
@@ -198,31 +198,27 @@ def test_the_balanced_view_subset_reaches_the_view_sets(chain, tmp_path):
     ws, params, _ = chain
     copy = Workspace(tmp_path / "ws")
     shutil.copytree(ws.root / "artifacts", copy.root / "artifacts")
-    generate.run(resolve_params("smoke", ["generate.view_subset=balanced"]), copy)
-    n = params["generate"]["num_views"]
+    generate.run(resolve_params("smoke", [override]), copy)
+    return (list(view_sets(ws, "generate").values()), list(view_sets(copy, "generate").values()), copy,
+            params["generate"]["num_views"])
+
+
+def test_the_balanced_view_subset_reaches_the_view_sets(chain, tmp_path):
+    from meshpose.geometry.views import paper_view_grid_deg
+
+    spread_sets, balanced_sets, copy, n = _view_sets_regenerated(chain, tmp_path, "generate.view_subset=balanced")
     assert n < 84
-    for spread, balanced in zip(view_sets(ws, "generate").values(), view_sets(copy, "generate").values(),
-                                strict=True):
+    for spread, balanced in zip(spread_sets, balanced_sets, strict=True):
         np.testing.assert_array_equal(spread.deltas_deg, paper_view_grid_deg(n))
         np.testing.assert_array_equal(balanced.deltas_deg, paper_view_grid_deg(n, subset="balanced"))
-        assert balanced.images(copy).shape == spread.images(ws).shape
+        assert balanced.images(copy).shape == spread.images(chain[0]).shape
 
 
 def test_the_orbit_view_grid_reaches_the_view_sets(chain, tmp_path):
-    import shutil
-
     from meshpose.geometry.views import paper_view_grid_deg
-    from pipeline.params import resolve_params
-    from stages import generate
-    from stages.base import Workspace
-    from stages.catalog.views import view_sets
 
-    ws, params, _ = chain
-    copy = Workspace(tmp_path / "ws")
-    shutil.copytree(ws.root / "artifacts", copy.root / "artifacts")
-    generate.run(resolve_params("smoke", ["generate.view_grid=orbit"]), copy)
-    n = params["generate"]["num_views"]
-    for default, orbit in zip(view_sets(ws, "generate").values(), view_sets(copy, "generate").values(), strict=True):
+    default_sets, orbit_sets, _, n = _view_sets_regenerated(chain, tmp_path, "generate.view_grid=orbit")
+    for default, orbit in zip(default_sets, orbit_sets, strict=True):
         np.testing.assert_array_equal(orbit.deltas_deg, paper_view_grid_deg(n, "orbit"))
         far = [int(np.sum(np.abs(vs.deltas_deg[:, 0]) > 90)) for vs in (default, orbit)]
         assert far[1] > far[0], far                          # more views of the far side than the paper's grid
