@@ -12,14 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["consensus_choice", "pairwise_angles_deg"]
+from meshpose.geometry.pose import geodesic_distance
 
-
-def pairwise_angles_deg(rotations: np.ndarray) -> np.ndarray:
-    """(n, n) float64 geodesic angles in degrees between (n, 3, 3) rotations."""
-    R = np.asarray(rotations, np.float64).reshape(-1, 3, 3)
-    cos = (np.einsum("aij,bij->ab", R, R) - 1.0) / 2.0
-    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+__all__ = ["consensus_choice"]
 
 
 def consensus_choice(rotations: np.ndarray, scores: np.ndarray, temperature: float, radius_deg: float) -> int:
@@ -37,7 +32,8 @@ def consensus_choice(rotations: np.ndarray, scores: np.ndarray, temperature: flo
         raise ValueError("no crop has a hypothesis to vote with")
     if temperature <= 0 or radius_deg <= 0:
         raise ValueError(f"temperature and radius_deg must be > 0, got {temperature}, {radius_deg}")
-    near = pairwise_angles_deg(np.asarray(rotations)[finite]) < radius_deg              # (m, m), symmetric
+    R = np.asarray(rotations, np.float64)[finite]
+    near = np.degrees(geodesic_distance(R[:, None], R[None])) < radius_deg              # (m, m), symmetric
     weight = np.exp((s[finite] - s[finite].max()) / temperature)
     support = near @ weight
     members = np.flatnonzero(near[np.argmax(support)])

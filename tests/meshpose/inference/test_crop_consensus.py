@@ -5,16 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from meshpose.geometry.pose import pascal_pose_to_rotmat
-from meshpose.inference.crop_consensus import consensus_choice, pairwise_angles_deg
+from meshpose.geometry.pose import geodesic_distance, pascal_pose_to_rotmat
+from meshpose.inference.crop_consensus import consensus_choice
 
 
 def _poses(azimuths_deg):
     return np.stack([pascal_pose_to_rotmat(np.radians(a), 0.2, 0.0) for a in azimuths_deg])
 
 
-def test_pairwise_angles_are_the_geodesic_distances():
-    angles = pairwise_angles_deg(_poses([0.0, 10.0, 180.0]))
+def test_the_vote_s_pairwise_angles_are_the_geodesic_distances():
+    R = _poses([0.0, 10.0, 180.0])
+    angles = np.degrees(geodesic_distance(R[:, None], R[None]))   # as consensus_choice compares its crops
     np.testing.assert_allclose(angles, [[0, 10, 180], [10, 0, 170], [180, 170, 0]], atol=1e-5)
 
 
