@@ -73,7 +73,7 @@ def _balanced_subset(num_views: int, azimuths_deg: np.ndarray, elevations_deg: n
     n_az, n_el = len(azimuths_deg), len(elevations_deg)
     per_row = np.full(n_el, num_views // n_el)
     per_row[: num_views % n_el] += 1  # the grid lists Δel 0 first, then ±15, ±30, ±45
-    by_value = np.argsort(np.where(azimuths_deg > 180.0, azimuths_deg - 360.0, azimuths_deg), kind="stable")
+    by_value = np.argsort(azimuths_deg, kind="stable")  # the grids' Δaz lie in (−180°, 180°]
     start = int(np.flatnonzero(azimuths_deg[by_value] == 0.0)[0])  # Δaz 0 heads every row: view 0 is kept
     band = np.searchsorted(np.unique(np.abs(elevations_deg)), np.abs(elevations_deg))
     picks = []
