@@ -117,7 +117,7 @@ train:
   paint_darken: 0.25
   far_view_weight: 1.0
   input_tone: linear
-  background_aug: 0.0
+  background_aug: 0.25
   background_textures: 256
   view_check: none
   view_check_after: 0.5

@@ -51,7 +51,12 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         # 6 CPU epochs: Adam at 5e-4 (not NeMo's 1e-4) converges in that budget (BENCHMARKS.md: acc30 0.90 → 1.00)
         # a quarter of the views' paint darkened (train.paint_darken): chosen on a 120-photo validation split, 5 seeds
         # (0.709 -> 0.779; BENCHMARKS.md, "dark paint from light paint"), test 0.714 -> 0.776
-        "train": {"encoder": "resnet_tiny", "epochs": 6, "image_size": 128, "lr": 5e-4, "paint_darken": 0.25},
+        # a quarter of the views over a procedural texture (train.background_aug): the generated views are all on
+        # white, so without it cluttered photos fail (validation 0.087); chosen on the 120-photo validation split,
+        # 3 seeds: cluttered 0.087 -> 0.398, white level (0.828 -> 0.817, within the seeds' spread); test white
+        # 0.791 -> 0.804, cluttered 0.101 -> 0.376 (BENCHMARKS.md, "background augmentation for cluttered photos")
+        "train": {"encoder": "resnet_tiny", "epochs": 6, "image_size": 128, "lr": 5e-4, "paint_darken": 0.25,
+                  "background_aug": 0.25},
         # the hulls' front/back and registration make the category frame consistent, and only then does a longer
         # fine-tune pay (BENCHMARKS.md, "the merge's front/back decided by shape": validation 0.352 → 0.442 at 6
         # epochs, test 0.300 → 0.393, 3 seeds; 6 fine-tune epochs without the hulls gain nothing); 10 epochs chosen

@@ -50,7 +50,8 @@ class Row:
 
 
 # each row switches one lever on over the row before; the last row is the default preset
-_NO_DARKENING = ("train.paint_darken=0",)
+_NO_BACKGROUNDS = ("train.background_aug=0",)
+_NO_DARKENING = ("train.paint_darken=0", *_NO_BACKGROUNDS)
 _NO_PRIOR = ("evaluate.elevation_prior_weight=0", *_NO_DARKENING)
 _UNREFINED = ("evaluate.silhouette_refine_iterations=0", *_NO_PRIOR)
 _TILTED_FRAME = ("merge.level_frame=false", *_UNREFINED)
@@ -79,9 +80,12 @@ ROWS: tuple[Row, ...] = (
     Row("+ elevation prior", "each hypothesis penalised by how far its camera lies outside the band of the training "
                              "photos' elevations", _NO_DARKENING),
     Row("+ paint darkening", "a quarter of the training views' paint darkened, so light cars stand in for dark "
-                             "ones", ()),
+                             "ones", _NO_BACKGROUNDS),
     Row("+ more photos, fewer views", "twice the photos with half the generated views each (the budget's sizes; "
-                                      "the default's 24 × 42 instead of 12 × 84)", (), half_the_photos=False),
+                                      "the default's 24 × 42 instead of 12 × 84)", _NO_BACKGROUNDS,
+        half_the_photos=False),
+    Row("+ background augmentation", "a quarter of the training views composited over a procedural texture, so "
+                                      "cluttered photos are not out of distribution", (), half_the_photos=False),
 )
 WORLDS = ("hard", "clean", "cad")
 
