@@ -173,6 +173,7 @@ stages:
     - meshpose/geometry/torch_pose.py
     - meshpose/geometry/views.py
     - meshpose/inference/__init__.py
+    - meshpose/inference/feature_mask.py
     - meshpose/inference/gather.py
     - meshpose/inference/grid.py
     - meshpose/inference/model.py
@@ -245,6 +246,7 @@ stages:
     - meshpose/geometry/torch_pose.py
     - meshpose/geometry/views.py
     - meshpose/inference/__init__.py
+    - meshpose/inference/feature_mask.py
     - meshpose/inference/gather.py
     - meshpose/inference/grid.py
     - meshpose/inference/model.py
@@ -258,6 +260,7 @@ stages:
     - meshpose/model/camera.py
     - meshpose/model/encoder.py
     - meshpose/model/flip_labels.py
+    - meshpose/model/foreground_head.py
     - meshpose/model/hull_alignment.py
     - meshpose/model/losses.py
     - meshpose/model/merge.py
@@ -323,6 +326,7 @@ stages:
     - meshpose/geometry/so3.py
     - meshpose/geometry/torch_pose.py
     - meshpose/inference/__init__.py
+    - meshpose/inference/feature_mask.py
     - meshpose/inference/gather.py
     - meshpose/inference/grid.py
     - meshpose/inference/model.py
@@ -334,6 +338,7 @@ stages:
     - meshpose/model/backgrounds.py
     - meshpose/model/camera.py
     - meshpose/model/encoder.py
+    - meshpose/model/foreground_head.py
     - meshpose/model/losses.py
     - meshpose/model/neural_mesh.py
     - meshpose/model/orbit_calibration.py
@@ -408,6 +413,7 @@ stages:
     - meshpose/inference/crop_consensus.py
     - meshpose/inference/elevation_prior.py
     - meshpose/inference/exported.py
+    - meshpose/inference/feature_mask.py
     - meshpose/inference/gather.py
     - meshpose/inference/grid.py
     - meshpose/inference/locate.py

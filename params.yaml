@@ -119,6 +119,7 @@ train:
   input_tone: linear
   background_aug: 0.25
   background_textures: 256
+  foreground_head_steps: 300
   view_check: none
   view_check_after: 0.5
   input_photo: false
@@ -151,6 +152,7 @@ evaluate:
   silhouette_refine_iterations: 4
   elevation_prior_weight: 3.0
   elevation_prior_sigmas: 1.5
+  feature_masks: false
   crop_background: photo
   box_centre_shifts_px: [-6.0, -3.0, 0.0, 3.0, 6.0]
   box_crop_choice: consensus

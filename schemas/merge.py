@@ -88,6 +88,31 @@ PHOTO_POSES_NPZ = NpzSpec("training photos' poses", {
 })
 
 
+FOREGROUND_HEAD_NPZ = NpzSpec("foreground head", {
+    "weight": ArraySpec("float32", ("d",), "p(object | cell) = σ(weight·f + bias) for the encoder's unit feature f "
+                                           "(meshpose.model.foreground_head: fitted on the training views over "
+                                           "textures, the encoder frozen)"),
+    "bias": ArraySpec("float32", (1,), "the logistic regression's bias"),
+})
+
+
+def write_foreground_head(path: str | Path, weight, bias: float) -> None:
+    """Write a foreground head ((d,) weight, scalar bias) as ``FOREGROUND_HEAD_NPZ`` atomically."""
+    write_npz(path, {"weight": np.asarray(weight, np.float32).reshape(-1),
+                     "bias": np.asarray([bias], np.float32)}, FOREGROUND_HEAD_NPZ)
+
+
+def read_foreground_head(path: str | Path, d: int, missing_ok: bool = False) -> tuple[np.ndarray, float] | None:
+    """(weight (d,) float32, bias) of a ``FOREGROUND_HEAD_NPZ`` file whose weight must have the encoder's ``d``
+    (None when it does not exist and ``missing_ok``: a model folder written without a head)."""
+    if missing_ok and not Path(path).is_file():
+        return None
+    head = read_npz(path, FOREGROUND_HEAD_NPZ)
+    if len(head["weight"]) != d:
+        raise ArtifactError(f"{path}: the foreground head has d = {len(head['weight'])}, the encoder outputs d = {d}")
+    return head["weight"], float(head["bias"][0])
+
+
 def write_photo_poses(path: str | Path, rotations) -> None:
     """Write the training photos' rotations (M, 3, 3) as ``PHOTO_POSES_NPZ`` atomically."""
     write_npz(path, {"rotations": np.asarray(rotations, np.float64).reshape(-1, 3, 3)}, PHOTO_POSES_NPZ)

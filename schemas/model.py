@@ -2,7 +2,9 @@
 ``category_mesh.npz`` (schemas.merge.CATEGORY_MESH_NPZ), and optionally ``category_hull.npz``
 (schemas.merge.CATEGORY_HULL_NPZ: the instances' carved hulls in the model's frame, which the search's silhouette
 term compares with the test image's mask), and ``photo_poses.npz`` (schemas.merge.PHOTO_POSES_NPZ: the
-training photos' cameras in the model's frame, whose elevations the search's elevation prior keeps to). merge,
+training photos' cameras in the model's frame, whose elevations the search's elevation prior keeps to), and
+``foreground_head.npz`` (schemas.merge.FOREGROUND_HEAD_NPZ: which feature cells show the object, for masks of
+photos segment rejected). merge,
 upper_bound and few_shot write this layout; evaluate, ``pipeline predict`` and the benchmarks read it through
 ``meshpose.inference.model``."""
 
@@ -17,23 +19,28 @@ ENCODER_FILE = "encoder.pt"
 MESH_FILE = "category_mesh.npz"
 HULL_FILE = "category_hull.npz"  # optional: the instances' carved hulls, for the search's silhouette term
 PHOTO_POSES_FILE = "photo_poses.npz"  # optional: the training photos' cameras, for the search's elevation prior
+FOREGROUND_HEAD_FILE = "foreground_head.npz"  # optional: which feature cells show the object, for masks on clutter
 InputTone = Literal["linear", "log"]  # the encoder's input tone (meshpose.model.encoder.tone_mapped)
 
 
-def write_optional_files(folder: str | Path, hulls: list | None, photo_rotations) -> list[Path]:
+def write_optional_files(folder: str | Path, hulls: list | None, photo_rotations,
+                         foreground_head: tuple | None = None) -> list[Path]:
     """Write a model folder's optional files for what is given — ``HULL_FILE`` from ``hulls`` (H arrays (P_i, 3),
-    the model's frame), ``PHOTO_POSES_FILE`` from ``photo_rotations`` ((M, 3, 3) model frame → camera) — and
-    remove an old one for what is not (None or empty); returns the paths written."""
-    from schemas.merge import write_category_hull, write_photo_poses
+    the model's frame), ``PHOTO_POSES_FILE`` from ``photo_rotations`` ((M, 3, 3) model frame → camera),
+    ``FOREGROUND_HEAD_FILE`` from ``foreground_head`` ((weight (d,), bias)) — and remove an old one for what is not
+    (None or empty); returns the paths written."""
+    from schemas.merge import write_category_hull, write_foreground_head, write_photo_poses
 
     folder = Path(folder)
     has_hulls = bool(hulls) and any(len(h) for h in hulls)
     has_photos = photo_rotations is not None and len(photo_rotations) > 0
     written = []
-    for path, given, write, part in ((folder / HULL_FILE, has_hulls, write_category_hull, hulls),
-                                     (folder / PHOTO_POSES_FILE, has_photos, write_photo_poses, photo_rotations)):
+    for path, given, write, part in ((folder / HULL_FILE, has_hulls, write_category_hull, (hulls,)),
+                                     (folder / PHOTO_POSES_FILE, has_photos, write_photo_poses, (photo_rotations,)),
+                                     (folder / FOREGROUND_HEAD_FILE, foreground_head is not None,
+                                      write_foreground_head, foreground_head)):
         if given:
-            write(path, part)
+            write(path, *part)
             written.append(path)
         else:
             path.unlink(missing_ok=True)

@@ -8,8 +8,9 @@ every merged alignment is decided again by the instances' carved visual hulls ('
 alignment is refined by registering its hull onto the anchor's ('register'), before the features are averaged
 again (meshpose.model.hull_alignment). With ``level_frame`` the finished model is turned so that the merged
 instances' mean up is its up (meshpose.model.merge.levelling_rotation). Writes a category
-model folder (``schemas.model``; with the merged instances' carved hulls, and their input photos' cameras in the
-category frame for the search's elevation prior): evaluate scores it, ``pipeline predict`` uses it. Like train,
+model folder (``schemas.model``; with the merged instances' carved hulls, their input photos' cameras in the
+category frame for the search's elevation prior, and a foreground head fitted on the merged instances' views,
+``train.foreground_head_steps``): evaluate scores it, ``pipeline predict`` uses it. Like train,
 it never reads ground truth.
 """
 
@@ -24,6 +25,7 @@ from pydantic import Field
 
 from meshpose.geometry.pose import geodesic_distance
 from meshpose.inference.model import load_encoder, save_category_model
+from meshpose.model.foreground_head import fit_foreground_head
 from meshpose.model.hull_alignment import front_back_asymmetry, hull_aligned, hulls_tell_front_from_back
 from meshpose.model.merge import MergeSettings, category_from_alignments, compose_view_rotations, levelling_rotation
 from meshpose.model.orbit_calibration import view_silhouettes
@@ -110,9 +112,14 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
     rotations = level @ rotations          # a rigid change of the category frame: the features stay on their vertices
     vertices = (np.asarray(meshes.vertices, np.float64) @ level.T).astype(np.float32)   # the identity: exact
     category_hulls = [hulls[i] @ rotations[i].T for i in np.flatnonzero(merged.merged)]
+    head = None
+    if train_cfg.foreground_head_steps:
+        sets = view_sets(ws)
+        head = fit_foreground_head(encoder, np.concatenate([sets[inst.object_id].images(ws) for inst in chosen]),
+                                   steps=train_cfg.foreground_head_steps, seed=base.seed)
     outputs = save_category_model(out, encoder, settings.model_copy(update={"frame": "learned"}), vertices,
                                   meshes.faces, features.numpy(), meshes.clutter, category_hulls,
-                                  photo_rotations(ws, chosen, rotations))
+                                  photo_rotations(ws, chosen, rotations), head)
     rows = [AlignmentRow(object_id=inst.object_id, mesh_index=inst.mesh_index,
                          rotation=rotations[inst.mesh_index].ravel().tolist(),
                          score=float(merged.scores[inst.mesh_index]),

@@ -5,7 +5,8 @@ Synthetic sources only (it reads the hidden shapes and poses): the emulator with
 training instance segment kept on generate's view grid and at generate's view size, the views go through
 superres's own configured upscaler (read from superres's manifest), and one neural mesh is trained in the object
 frame with the true rotations. Writes a category-model folder like merge's (``schemas.model``, frame 'object',
-its hulls carved from the exact views at their true poses), which evaluate scores. On a real-data source there
+its hulls carved from the exact views at their true poses, its foreground head fitted on them as merge fits
+its own), which evaluate scores. On a real-data source there
 is no hidden shape: the stage writes no model and says so.
 """
 
@@ -20,6 +21,7 @@ from pydantic import Field
 from meshpose.backends.superres import UpscalerSettings, upscaler_from_settings
 from meshpose.geometry.pose import pascal_pose_to_rotmat
 from meshpose.inference.model import save_category_model
+from meshpose.model.foreground_head import fit_foreground_head
 from meshpose.model.orbit_calibration import view_silhouettes
 from meshpose.model.trainer import TrainConfig, train_with_progress
 from meshpose.model.visual_hull import hulls_by_group
@@ -109,10 +111,12 @@ def run(params: dict[str, Any], ws: Workspace, shard: str | None = None) -> Stag
                                   "train upper bound", num_meshes=1, view_azimuths_deg=azimuths)
     settings = trained.model_settings(train_config, base.category, "object")
     clutter = trained.clutter_bank.features.detach().cpu().numpy() if trained.clutter_bank is not None else None
+    head = fit_foreground_head(trained.encoder, images, steps=train_cfg.foreground_head_steps, seed=base.seed) \
+        if train_cfg.foreground_head_steps else None
     result.outputs = save_category_model(out, trained.encoder, settings, trained.vertices, trained.faces,
                                          trained.features[0].detach().cpu().numpy(), clutter,
                                          hulls_by_group(view_silhouettes(images), rotations, instance,
                                                         settings.image_size, settings.focal_px, settings.distance),
-                                         photos)
+                                         photos, head)
     result.counts = {"trained": 1, "views": int(len(images)), "epochs": train_config.epochs}
     return finish_stage(ws, STAGE, config, result, started)

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from meshpose.backends.onnx_export import DYNAMO_MIN_OPSET, export_onnx, written_opset
+from meshpose.inference.feature_mask import ForegroundHead, foreground_head_of
 from meshpose.inference.search import COARSE_STEP_DEG, COARSE_VERTICES, SearchTables
 from meshpose.model.camera import VirtualCamera
 from schemas.estimator import (
@@ -139,6 +140,7 @@ class ExportedModel:
             the category mesh. grid: the stored :class:`StoredGrid`. manifest: the folder's manifest.
         hulls: the instances' hulls (H arrays (P_i, 3) float32, the model's frame) for the silhouette term, or None.
         photo_rotations: (M, 3, 3) float64 the training photos' cameras for the elevation prior, or None.
+        foreground_head: the model's :class:`~meshpose.inference.feature_mask.ForegroundHead`, or None.
     """
 
     encoder: OnnxEncoder
@@ -153,6 +155,7 @@ class ExportedModel:
     device: str = field(default="cpu")
     hulls: list[np.ndarray] | None = None
     photo_rotations: np.ndarray | None = None
+    foreground_head: ForegroundHead | None = None
 
     @property
     def camera(self) -> VirtualCamera:
@@ -195,7 +198,8 @@ def load_exported_model(folder: str | Path, providers=None) -> ExportedModel:
     encoder = OnnxEncoder(folder / ENCODER_ONNX, s.image_size, providers)
     return ExportedModel(encoder, s, mesh["vertices"], mesh["faces"], mesh["features"], mesh["clutter"], grid,
                          manifest, folder, hulls=read_category_hull(folder / HULL_FILE, missing_ok=True),
-                         photo_rotations=read_photo_poses(folder / PHOTO_POSES_FILE, missing_ok=True))
+                         photo_rotations=read_photo_poses(folder / PHOTO_POSES_FILE, missing_ok=True),
+                         foreground_head=foreground_head_of(folder, s.d))
 
 
 def export_estimator(model_dir: str | Path, target: str | Path, search=None, opset: int = DYNAMO_MIN_OPSET) -> Path:
@@ -204,7 +208,7 @@ def export_estimator(model_dir: str | Path, target: str | Path, search=None, ops
     Args:
         model_dir: a model folder (encoder.pt, category_mesh.npz) or a workspace root holding artifacts/merge.
         target: the folder to write (created; its four files replaced, and ``category_hull.npz`` / ``photo_poses.npz``
-            when the model has hulls / training photos' poses).
+            / ``foreground_head.npz`` when the model has hulls / training photos' poses / a foreground head).
         search: the :class:`~meshpose.inference.predictor.SearchSettings` whose pose grid is stored (default:
             evaluate's defaults); the exported model searches with this grid only.
         opset: the ONNX opset of encoder.onnx (:func:`meshpose.backends.onnx_export.export_onnx`: torch's dynamo
@@ -236,7 +240,9 @@ def export_estimator(model_dir: str | Path, target: str | Path, search=None, ops
     write_npz(target / POSE_GRID_FILE, {"angles": grid.angles, "rotations": grid.rotations, "azimuth_deg": az,
                                         "elevation_deg": el, "theta_deg": th, **arrays}, POSE_GRID_NPZ)
     write_category_mesh(target / MESH_FILE, model.vertices, model.faces, model.features, model.clutter)
-    write_optional_files(target, model.hulls, model.photo_rotations)
+    head = model.foreground_head
+    write_optional_files(target, model.hulls, model.photo_rotations,
+                         None if head is None else (head.weight, head.bias))
     manifest = EstimatorManifest(
         versions={"meshpose": _version("meshpose"), "torch": torch.__version__,
                   "onnx_opset": str(written_opset(opset, exporter))},

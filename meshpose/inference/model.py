@@ -4,7 +4,8 @@ Folder layout (``schemas.model``): ``encoder.pt`` — ``{"state_dict", "settings
 loaded with ``torch.load(weights_only=True)`` (no pickled code runs), the settings validated as
 :class:`~schemas.model.ModelSettings`; ``category_mesh.npz`` — vertices (K, 3), faces (F, 3), features (K, d)
 unit rows, clutter (C, d), checked against ``schemas.merge.CATEGORY_MESH_NPZ``; optionally ``category_hull.npz``
-(the instances' carved hulls) and ``photo_poses.npz`` (the training photos' cameras, model frame → camera).
+(the instances' carved hulls), ``photo_poses.npz`` (the training photos' cameras, model frame → camera) and
+``foreground_head.npz`` (:class:`~meshpose.inference.feature_mask.ForegroundHead`).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 import torch
 
 from meshpose.checkpoints import read_checkpoint, write_checkpoint
+from meshpose.inference.feature_mask import ForegroundHead, foreground_head_of
 from meshpose.model.camera import VirtualCamera
 from schemas.merge import read_category_hull, read_category_mesh, read_photo_poses, write_category_mesh
 from schemas.model import (
@@ -53,6 +55,8 @@ class CategoryModel:
             the search's silhouette term projects; None when the folder has no ``category_hull.npz``.
         photo_rotations: (M, 3, 3) float64 the training photos' cameras (model frame → camera), whose
             elevations the search's elevation prior keeps to; None when the folder has no ``photo_poses.npz``.
+        foreground_head: which feature cells show the object (masks for crops segment gave none, the search's
+            ``feature_masks``); None when the folder has no ``foreground_head.npz``.
     """
 
     encoder: torch.nn.Module
@@ -64,6 +68,7 @@ class CategoryModel:
     folder: Path | None = None
     hulls: list[np.ndarray] | None = None
     photo_rotations: np.ndarray | None = None
+    foreground_head: ForegroundHead | None = None
 
     @property
     def camera(self) -> VirtualCamera:
@@ -108,14 +113,17 @@ def load_encoder(path: Path, device: str | torch.device = "cpu") -> tuple[torch.
 
 def save_category_model(folder: Path, encoder: torch.nn.Module, settings: ModelSettings, vertices, faces, features,
                         clutter, hulls: list[np.ndarray] | None = None,
-                        photo_rotations: np.ndarray | None = None) -> list[Path]:
+                        photo_rotations: np.ndarray | None = None,
+                        foreground_head: ForegroundHead | None = None) -> list[Path]:
     """Write a model folder (``encoder.pt``, ``category_mesh.npz``; ``category_hull.npz`` when ``hulls``, H
-    arrays (P_i, 3) in the model's frame, are given, and ``photo_poses.npz`` when ``photo_rotations``, (M, 3, 3)
-    model frame → camera, are; an old optional file is removed otherwise); returns the paths written."""
+    arrays (P_i, 3) in the model's frame, are given, ``photo_poses.npz`` when ``photo_rotations``, (M, 3, 3)
+    model frame → camera, are, and ``foreground_head.npz`` when ``foreground_head`` is; an old optional file is
+    removed otherwise); returns the paths written."""
     folder = Path(folder)
     save_encoder(folder / ENCODER_FILE, encoder, settings)
     write_category_mesh(folder / MESH_FILE, vertices, faces, features, clutter)
-    return [folder / ENCODER_FILE, folder / MESH_FILE, *write_optional_files(folder, hulls, photo_rotations)]
+    head = None if foreground_head is None else (foreground_head.weight, foreground_head.bias)
+    return [folder / ENCODER_FILE, folder / MESH_FILE, *write_optional_files(folder, hulls, photo_rotations, head)]
 
 
 def load_category_model(folder: Path, device: str | torch.device = "cpu") -> CategoryModel:
@@ -125,4 +133,5 @@ def load_category_model(folder: Path, device: str | torch.device = "cpu") -> Cat
     mesh = read_category_mesh(folder / MESH_FILE, settings.d)
     return CategoryModel(encoder, settings, mesh["vertices"], mesh["faces"], mesh["features"], mesh["clutter"],
                          folder, read_category_hull(folder / HULL_FILE, missing_ok=True),
-                         read_photo_poses(folder / PHOTO_POSES_FILE, missing_ok=True))
+                         read_photo_poses(folder / PHOTO_POSES_FILE, missing_ok=True),
+                         foreground_head_of(folder, settings.d))

@@ -139,6 +139,11 @@ class SearchSettings(BaseModel):
                                       "training photos' elevations, about their mean (chosen on two validation "
                                       "splits, the world's and one with its photos drawn at the training photos' "
                                       "elevations: 1 gains more on the first and loses on the second)")
+    feature_masks: bool = Field(
+        False, description="a crop without a mask (a photo segment rejected: clutter) gets the model's own: its "
+                           "foreground head's cells (meshpose.model.foreground_head) seed GrabCut "
+                           "(meshpose.inference.feature_mask), so the silhouette term and its refinement run; a "
+                           "model without foreground_head.npz is searched without; off = the features alone")
     crop_background: Literal["photo", "white"] = Field(
         "photo", description="what the encoder sees around the object: 'photo' = the crop as it is (the paper, "
                              "NeMo); 'white' = white outside the object's mask (segment's, or the segmentation "
@@ -496,8 +501,9 @@ class PoseEstimator:
                        ) -> list[list[PoseHypothesis]]:
         """Hypotheses (the model's frame, best first) for (N, S, S, 3) uint8 crops already in the virtual camera;
         ``top_k`` defaults to the search settings'. masks: optional N (S, S) bool object masks in the crops (None
-        entries allowed) for the silhouette term and, with ``crop_background='white'``, the crops' whitening;
-        refine: as :meth:`estimate_maps`."""
+        entries allowed) for the silhouette term and, with ``crop_background='white'``, the crops' whitening; with
+        ``feature_masks`` a None entry is filled from the model's foreground head (``ForegroundHead.mask``; the
+        crop is not whitened with it); refine: as :meth:`estimate_maps`."""
         top_k = self.search.top_k if top_k is None else int(top_k)
         crops = np.asarray(crops)
         S = self.camera.image_size
@@ -505,7 +511,11 @@ class PoseEstimator:
             raise ValueError(f"crops must be (N, {S}, {S}, 3) uint8, got {crops.shape}")
         if self.search.crop_background == "white" and masks is not None:
             crops = whitened_crops(crops, masks)
-        return self.estimate_maps(self.model.feature_maps(crops), top_k, masks, refine)
+        maps, head = self.model.feature_maps(crops), self.model.foreground_head
+        if self.search.feature_masks and head is not None:
+            masks = [head.mask(f, c) if m is None else m for f, c, m in zip(maps, crops, masks or [None] * len(crops),
+                                                                            strict=True)]
+        return self.estimate_maps(maps, top_k, masks, refine)
 
     def estimate_maps(self, maps, top_k: int | None = None, masks=None, refine: bool = True
                       ) -> list[list[PoseHypothesis]]:

@@ -136,6 +136,11 @@ class TrainConfig(BaseModel):
         0.0, ge=0, le=1, description="Probability that a view is composited over a random procedural texture "
                                      "(meshpose.model.backgrounds); 0 = the paper's white views.")
     background_textures: int = Field(256, ge=1, description="Procedural textures generated for background_aug.")
+    foreground_head_steps: int = Field(
+        300, ge=0, description="merge and upper_bound: Adam steps of the foreground head fitted on the finished "
+                               "model's frozen features of its training views over textures "
+                               "(meshpose.model.foreground_head; evaluate's feature_masks uses it for photos "
+                               "segment rejected); 0 = no head.")
     view_check: Literal["none", "drop", "twin"] = Field(
         "none", description="Front/back self-check of the views after view_check_after of the epochs "
                            "(meshpose.model.view_check): 'drop' leaves out the views whose 180°-about-up twin pose "

@@ -200,12 +200,13 @@ def test_supervised_end_to_end(tiny_chain, data):
 
 
 def test_a_disabled_upper_bound_leaves_no_old_model_behind(tmp_path):
-    from schemas.model import ENCODER_FILE, HULL_FILE, MESH_FILE, PHOTO_POSES_FILE
+    from schemas.model import ENCODER_FILE, FOREGROUND_HEAD_FILE, HULL_FILE, MESH_FILE, PHOTO_POSES_FILE
 
     ws = Workspace(tmp_path)
     out = ws.stage_dir("upper_bound")
     out.mkdir(parents=True, exist_ok=True)
-    for name in (ENCODER_FILE, MESH_FILE, HULL_FILE, PHOTO_POSES_FILE):
+    files = (ENCODER_FILE, MESH_FILE, HULL_FILE, PHOTO_POSES_FILE, FOREGROUND_HEAD_FILE)
+    for name in files:
         (out / name).write_bytes(b"old")
     stage_module("upper_bound").run(resolve_params("smoke", ["upper_bound.enabled=false"]), ws)
-    assert not [p.name for p in out.iterdir() if p.name in (ENCODER_FILE, MESH_FILE, HULL_FILE, PHOTO_POSES_FILE)]
+    assert not [p.name for p in out.iterdir() if p.name in files]

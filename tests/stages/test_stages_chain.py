@@ -89,6 +89,24 @@ def test_merge_outputs_are_consistent(chain):
     np.testing.assert_allclose(np.linalg.norm(mesh["features"], axis=1), 1.0, atol=1e-4)
 
 
+@pytest.mark.parametrize("stage", ["merge", "upper_bound"])
+def test_merge_and_the_upper_bound_fit_a_foreground_head_on_their_views(chain, stage):
+    """Each model's head, fitted on its own training views over textures, says its training views' object cells
+    are the object more often than not and their white surroundings are not."""
+    from meshpose.inference.model import load_category_model
+    from meshpose.model.backgrounds import foreground_masks
+    from stages.catalog.views import view_sets
+
+    ws, _, _ = chain
+    model = load_category_model(ws.stage_dir(stage))
+    assert model.foreground_head is not None and len(model.foreground_head.weight) == model.settings.d
+    views = np.concatenate([vs.images(ws) for vs in view_sets(ws).values()])[:16]
+    p = np.stack([model.foreground_head.probabilities(m) for m in model.feature_maps(views)])
+    h = p.shape[-1]
+    cells = foreground_masks(views).reshape(len(views), h, views.shape[1] // h, h, views.shape[1] // h).mean((2, 4))
+    assert p[cells == 1].mean() > 0.5 > p[cells == 0].mean()
+
+
 def test_evaluate_reports_both_protocols_with_consistent_numbers(chain):
     ws, _, _ = chain
     metrics = Metrics.model_validate_json((ws.root / "artifacts" / "metrics.json").read_text())

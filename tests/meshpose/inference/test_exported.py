@@ -50,6 +50,12 @@ def test_the_folder_holds_the_four_files_and_a_valid_manifest(exported, smoke_mo
     # and the training photos' poses for the elevation prior
     photos = read_photo_poses(smoke_model_workspace / "artifacts" / "merge" / PHOTO_POSES_FILE)
     np.testing.assert_array_equal(load_exported_model(exported).photo_rotations, photos)
+    # and the foreground head for masks of photos segment rejects
+    head, source_head = load_exported_model(exported).foreground_head, PoseEstimator.load(
+        smoke_model_workspace / "artifacts" / "merge").model.foreground_head
+    assert head is not None and source_head is not None
+    np.testing.assert_array_equal(head.weight, source_head.weight)
+    assert head.bias == source_head.bias
     manifest = EstimatorManifest.model_validate_json((exported / ESTIMATOR_MANIFEST).read_text())
     model = load_exported_model(exported)
     assert manifest.category == "car" and manifest.settings == model.settings

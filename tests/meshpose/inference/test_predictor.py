@@ -137,6 +137,33 @@ def test_the_silhouette_refinement_moves_given_crops_and_leaves_box_crops_alone(
     assert on.estimate_crops(crop, 2, mask, refine=False)[0][0].score == unrefined[0].score
 
 
+def test_feature_masks_fill_only_the_crops_without_a_mask(workspace, test_rows, monkeypatch):
+    """With ``feature_masks`` a crop given no mask gets the model's own (its foreground head seeding GrabCut), a
+    crop given one keeps it; off, the crops are searched as they were given."""
+    from meshpose.inference.predictor import SearchSettings
+
+    on = PoseEstimator.load(workspace, SearchSettings(feature_masks=True, refine_steps=0), grid=COARSE)
+    off = PoseEstimator(on.model, on.search.model_copy(update={"feature_masks": False}), on.grid)
+    assert on.model.foreground_head is not None
+    image = cv2.cvtColor(cv2.imread(str(workspace / test_rows[0].path)), cv2.COLOR_BGR2RGB)
+    located = off.estimate(image, top_k=1)
+    S = on.camera.image_size
+    crops = np.stack([warp_to_canvas(image, located.crop.transform, S)] * 2)
+    given = warp_mask(located.crop.mask, located.crop.transform, S)
+    seen = {}
+    for name, est in (("on", on), ("off", off)):
+        real = est.estimate_maps
+        monkeypatch.setattr(est, "estimate_maps", lambda maps, top_k, masks, refine, real=real, name=name: (
+            seen.__setitem__(name, masks), real(maps, top_k, masks, refine))[1])
+        est.estimate_crops(crops, 1, [None, given])
+    assert seen["off"][0] is None and seen["off"][1] is given
+    own = on.model.foreground_head.mask(on.model.feature_maps(crops)[0], crops[0])
+    assert seen["on"][1] is given and seen["on"][0] is not None
+    np.testing.assert_array_equal(seen["on"][0], own)
+    # on a white-background smoke photo the smoke model's (a few epochs of training) own mask overlaps segment's
+    assert (own & given).sum() / (own | given).sum() > 0.3
+
+
 def test_alignment_maps_hypotheses_to_the_object_frame(workspace, estimator, test_rows):
     from scipy.spatial.transform import Rotation
 
