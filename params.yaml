@@ -152,7 +152,7 @@ evaluate:
   silhouette_refine_iterations: 4
   elevation_prior_weight: 3.0
   elevation_prior_sigmas: 1.5
-  feature_masks: false
+  feature_masks: true
   crop_background: photo
   box_centre_shifts_px: [-6.0, -3.0, 0.0, 3.0, 6.0]
   box_crop_choice: consensus

@@ -62,6 +62,10 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
         # epochs, test 0.300 → 0.393, 3 seeds; 6 fine-tune epochs without the hulls gain nothing); 10 epochs chosen
         # on validation (0.442 → 0.495), test 0.393 → 0.409 ("a gate on the hulls' front/back")
         "merge": {"finetune_epochs": 10, "hull_alignment": "register"},
+        # a photo segment rejects (clutter) gets its mask from the model's own foreground head, so the silhouette
+        # term runs on it too: chosen on the 120-photo cluttered validation split, 3 seeds: 0.398 -> 0.487 (every
+        # seed up); white photos, which segment masks, are untouched (BENCHMARKS.md, "masks from the model itself")
+        "evaluate": {"feature_masks": True},
     },
     "clean": {
         "prepare": dict(CLEAN_WORLD["prepare"]),

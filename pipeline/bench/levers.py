@@ -50,7 +50,8 @@ class Row:
 
 
 # each row switches one lever on over the row before; the last row is the default preset
-_NO_BACKGROUNDS = ("train.background_aug=0",)
+_NO_FEATURE_MASKS = ("evaluate.feature_masks=false",)
+_NO_BACKGROUNDS = ("train.background_aug=0", *_NO_FEATURE_MASKS)
 _NO_DARKENING = ("train.paint_darken=0", *_NO_BACKGROUNDS)
 _NO_PRIOR = ("evaluate.elevation_prior_weight=0", *_NO_DARKENING)
 _UNREFINED = ("evaluate.silhouette_refine_iterations=0", *_NO_PRIOR)
@@ -85,7 +86,11 @@ ROWS: tuple[Row, ...] = (
                                       "the default's 24 × 42 instead of 12 × 84)", _NO_BACKGROUNDS,
         half_the_photos=False),
     Row("+ background augmentation", "a quarter of the training views composited over a procedural texture, so "
-                                      "cluttered photos are not out of distribution", (), half_the_photos=False),
+                                      "cluttered photos are not out of distribution", _NO_FEATURE_MASKS,
+        half_the_photos=False),
+    Row("+ feature masks", "a photo segment rejects (clutter) masked by the model's own foreground head, so the "
+                           "silhouette term runs on it; the white photos segment masks are untouched", (),
+        half_the_photos=False),
 )
 WORLDS = ("hard", "clean", "cad")
 

@@ -238,8 +238,8 @@ def test_the_rows_before_more_photos_train_half_the_photos_with_twice_the_views(
     assert by_name["paper"].size_sets(run) == ["prepare.num_train=12", "generate.num_views=84"]
     assert ROWS[-1].size_sets(run) == ["prepare.num_train=24", "generate.num_views=42"]  # the default preset's
     # the rows from "+ more photos, fewer views" on train on the budget's sizes, the rows before on half the photos
-    assert [r.name for r in ROWS if not r.half_the_photos] == [r.name for r in ROWS[-2:]]
-    assert ROWS[-2].name == "+ more photos, fewer views" and ROWS[-1].sets == ()
+    assert [r.name for r in ROWS if not r.half_the_photos] == [r.name for r in ROWS[-3:]]
+    assert ROWS[-3].name == "+ more photos, fewer views" and ROWS[-1].sets == ()
     from pipeline.params import resolve_params
 
     default = resolve_params("default")
