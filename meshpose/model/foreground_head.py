@@ -29,7 +29,7 @@ TEXTURE_SEED = 7_919  # the head's textures: another draw than train.background_
 
 def fit_foreground_head(encoder: torch.nn.Module, views: np.ndarray, white_share: float = 0.25,
                         steps: int = 300, batch_cells: int = 65_536, seed: int = 0,
-                        num_textures: int = 256) -> ForegroundHead:
+                        num_textures: int = 256, max_views: int = 1_024) -> ForegroundHead:
     """Fit the head on ``views`` composited over procedural textures.
 
     Args:
@@ -38,6 +38,8 @@ def fit_foreground_head(encoder: torch.nn.Module, views: np.ndarray, white_share
         white_share: share of the views left on white (the head must also say white is background).
         steps: Adam steps of the logistic regression, ``batch_cells`` feature cells each.
         seed: draws the textures' placement and the cells; the textures themselves come from ``TEXTURE_SEED``.
+        max_views: at most this many views, evenly spaced, are used (their features are held in memory at once:
+            about 0.5 MB a view at 128 px and d = 128; the default run's 1,008 are all used).
     Returns:
         the fitted :class:`ForegroundHead`. Each cell's target is the share of its pixels on the object.
     """
@@ -48,6 +50,8 @@ def fit_foreground_head(encoder: torch.nn.Module, views: np.ndarray, white_share
         raise ValueError(f"views must be (N ≥ 1, S, S, 3) uint8, got {views.shape} {views.dtype}")
     if not 0.0 <= white_share < 1.0:
         raise ValueError(f"white_share must be in [0, 1), got {white_share}")
+    if len(views) > max_views:
+        views = views[np.linspace(0, len(views) - 1, max_views).round().astype(int)]
     size = views.shape[1]
     gen = torch.Generator().manual_seed(int(seed))
     alpha = torch.from_numpy(foreground_masks(views, erode_px=0))[:, None].float()

@@ -114,6 +114,19 @@ def test_the_fitted_head_finds_the_object_on_textures_it_never_saw():
     assert p[cells == 1].mean() > 0.8 and p[cells == 0].mean() < 0.3
 
 
+def test_the_fit_holds_at_most_max_views_views_features(monkeypatch):
+    import meshpose.model.trainer as trainer
+
+    seen = []
+    real = trainer.extract_features
+    monkeypatch.setattr(trainer, "extract_features", lambda encoder, images, **kw: (seen.append(len(images)),
+                                                                                     real(encoder, images, **kw))[1])
+    views, _ = _green_squares(10, np.random.default_rng(3))
+    fit_foreground_head(ColourCells(), views, steps=2, max_views=4)
+    fit_foreground_head(ColourCells(), views, steps=2)
+    assert seen == [4, 10]
+
+
 def test_a_model_folders_head_is_read_back_and_checked(tmp_path):
     assert foreground_head_of(tmp_path, 4) is None
     write_foreground_head(tmp_path / FOREGROUND_HEAD_FILE, np.arange(4, dtype=np.float32), -0.25)
